@@ -1,0 +1,1 @@
+"""Procedural speech-synchronised face animation with exact ground truth on any topology."""

@@ -1,0 +1,1 @@
+"""Networks: DiffusionNet (sparse, batched over frames), audio encoders, temporal modules, ScanTalk, checkpoints."""
