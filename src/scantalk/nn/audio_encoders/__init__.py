@@ -1,0 +1,1 @@
+"""Implementation modules of :mod:`scantalk.nn.audio` (import from there)."""
