@@ -28,6 +28,8 @@ log = logging.getLogger(__name__)
 SAMPLE_RATE = 16_000
 #: The default guard against meshes that would take very long on a CPU.
 DEFAULT_MAX_VERTICES = 250_000
+#: The audio encoders' receptive field: 25 ms at 16 kHz.
+MIN_SAMPLES = 400
 
 
 @dataclass
@@ -60,10 +62,16 @@ class Animation:
     def duration_s(self) -> float:
         return self.num_frames / float(self.fps)
 
-    def save(self, path: str | Path, *, format: str | None = None, overwrite: bool = False, **options: Any) -> Path:
-        """Write the animation; the format comes from the extension or ``format``."""
-        from scantalk.export import write_animation
+    def save(self, path: str | Path, *, format: str | None = None, overwrite: bool = False, **options: Any) -> Any:
+        """Write the animation; the format comes from the extension or ``format``.
 
+        Returns the exporter's :class:`~scantalk.export.ExportResult` (``.path``, ``.files``, ``.notes``).
+        """
+        from scantalk.export import detect_format, write_animation
+
+        fmt = detect_format(path, format).name
+        for key, value in self._format_defaults(fmt).items():
+            options.setdefault(key, value)
         audio = (self.audio, self.sample_rate) if self.audio is not None else None
         return write_animation(
             path,
@@ -76,6 +84,21 @@ class Animation:
             overwrite=overwrite,
             **options,
         )
+
+
+    def _format_defaults(self, fmt: str) -> dict[str, Any]:
+        """Options that follow from the user's frame: units for USD, view axes for video."""
+        transform = self.report.get("alignment", {}).get("transform")
+        if transform is None:
+            return {}
+        scale = float(transform["scale"])
+        rotation = np.asarray(transform["rotation"], dtype=np.float64)
+        if fmt == "usd":
+            return {"meters_per_unit": scale}
+        if fmt == "mp4":
+            # The model frame looks +z with y up; express those axes in the user's frame.
+            return {"forward": tuple(rotation.T @ [0.0, 0.0, 1.0]), "up": tuple(rotation.T @ [0.0, 1.0, 0.0])}
+        return {}
 
 
 def estimate_cost(num_vertices: int, num_frames: int, threads: int = 2) -> dict[str, float]:
@@ -163,10 +186,9 @@ def predict_displacements(
 
     Long audio is processed in overlapping windows (``window_s`` seconds, ``overlap_s``
     overlap) whose displacements are cross-faded linearly, so memory is bounded by the
-    window, not the file. T follows ScanTalk's rule ``int(n50 / 50 * fps)``.
+    window, not the file. T = round(seconds * fps): the animation lasts as long as the audio.
     """
     from scantalk.geometry.cache import get_operators
-    from scantalk.nn.audio import num_frames_for
     from scantalk.nn.diffusion_net import TorchOperators
 
     timings: dict[str, float] = {}
@@ -176,8 +198,10 @@ def predict_displacements(
     timings["operators_s"] = time.perf_counter() - t0
     tops = TorchOperators.from_surface(ops, device=device)
 
-    total = num_frames_for(int(waveform.shape[0]), fps)
-    if total < 1:
+    # One frame per 1/fps of audio, so the animation lasts exactly as long as the speech
+    # (ScanTalk's predict uses int(n50 / 50 * fps), which drops up to a frame and a CNN hop).
+    total = int(round(waveform.shape[0] / SAMPLE_RATE * fps))
+    if total < 1 or waveform.shape[0] < MIN_SAMPLES:
         raise AudioError(
             f"the audio is too short ({waveform.shape[0] / SAMPLE_RATE * 1000:.0f} ms) for one frame at {fps:g} fps"
         )

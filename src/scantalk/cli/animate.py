@@ -47,7 +47,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
-    v.add_argument("--resolution", type=int, default=None, help="video height in pixels per view")
+    v.add_argument("--resolution", type=int, default=None, help="video size in pixels per view (default 512)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
@@ -120,14 +120,17 @@ def run(args: argparse.Namespace) -> int:
     if args.side_view:
         options["side_view"] = True
     if args.resolution:
-        options["resolution"] = args.resolution
-    out = anim.save(args.output, format=args.format, overwrite=args.overwrite, **options)
-    summary = {"output": str(out), **anim.report}
+        options["size"] = args.resolution
+    result = anim.save(args.output, format=args.format, overwrite=args.overwrite, **options)
+    out = result.path
+    summary = {"file": str(out), "format": result.format, "notes": list(result.notes), **anim.report}
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
         for w in anim.report.get("alignment", {}).get("warnings", []):
             print(f"warning: {w}", file=sys.stderr)
+        for note in result.notes:
+            print(f"note: {note}", file=sys.stderr)
         t = anim.report["timings"]
         print(
             f"wrote {out}: {anim.num_frames} frames at {anim.fps:g} fps, {anim.vertices.shape[1]} vertices "
