@@ -128,13 +128,28 @@ def test_bad_audio_gets_clear_errors(face, tiny_model_dir, tmp_path):
 
 def test_silent_and_unusual_rates_work(face, tiny_model_dir, tmp_path):
     silent = animate(face, (np.zeros(16000, np.float32), 16000), model=tiny_model_dir)
-    assert "silent audio" in silent.report.get("warnings", [])
+    assert any(w.startswith("silent audio") for w in silent.report["warnings"])
     assert np.isfinite(silent.vertices).all()
     for sr, ch in [(8000, 1), (96000, 2)]:
         path = tmp_path / f"s{sr}.wav"
         sf.write(path, _speech(0.5, sr, ch), sr)
         anim = animate(face, path, model=tiny_model_dir)
         assert anim.num_frames == 15
+
+
+def test_not_a_face_and_closed_lips_are_reported(face, tiny_model_dir):
+    from scantalk.data.synthetic.head import procedural_head
+    from tests.helpers import icosphere
+
+    v, f = icosphere(3, 0.1)
+    ball = animate(Mesh(v, f), (_speech(0.5), 16000), model=tiny_model_dir)
+    assert not ball.report["face_check"]["looks_like_face"]
+    assert any("does not look like a face" in w for w in ball.report["warnings"])
+    assert face.num_vertices and animate(face, (_speech(0.5), 16000), model=tiny_model_dir).report["mouth_opening"]
+    closed = procedural_head(seed=3, resolution=600, mouth_opening=False)
+    anim = animate(closed, (_speech(0.5), 16000), model=tiny_model_dir)
+    assert not anim.report["mouth_opening"]
+    assert any("cannot part" in w for w in anim.report["warnings"])
 
 
 def test_point_cloud_and_huge_mesh_are_refused(face, tiny_model_dir):

@@ -283,7 +283,8 @@ def animate(
         an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
         vertex order.
     """
-    from scantalk.geometry.align import estimate_alignment
+    from scantalk.geometry.align import estimate_alignment, face_likeness
+    from scantalk.geometry.inspect import find_mouth_opening
     from scantalk.geometry.io import read_mesh
     from scantalk.geometry.mesh import Mesh
     from scantalk.geometry.repair import repair_mesh
@@ -304,8 +305,7 @@ def animate(
     duration = waveform.shape[0] / SAMPLE_RATE
     report["audio"] = {"path": audio_path, "text": text, "duration_s": duration}
     if float(np.abs(waveform).max(initial=0.0)) < 1e-4:
-        log.warning("the audio is silent: the face will stay (almost) neutral")
-        report.setdefault("warnings", []).append("silent audio")
+        report.setdefault("warnings", []).append("silent audio: the face will stay (almost) neutral")
 
     if repair:
         fixed = repair_mesh(user_mesh)
@@ -325,10 +325,26 @@ def animate(
         work.vertices, work.faces, scale=scale, units=units, up=up, forward=forward,
         matrix=transform, auto_orient=auto_orient,
     )
-    for w in align.warnings:
-        log.warning(w)
     report["alignment"] = align.to_dict()
     template = align.alignment.to_model(work.vertices)
+    warnings = report.setdefault("warnings", [])
+    warnings.extend(align.warnings)
+    likeness = face_likeness(template)
+    report["face_check"] = likeness
+    if not likeness["looks_like_face"]:
+        warnings.append(
+            f"{user_mesh.name}: does not look like a face in the model frame (no nose found: prominence "
+            f"{likeness['nose_prominence_m'] * 1000:.1f} mm): check --up/--forward/--units; the animation "
+            "will be meaningless on a mesh that is not a face"
+        )
+    mouth = find_mouth_opening(template, work.faces)
+    report["mouth_opening"] = bool(mouth["likely"])
+    if not mouth["likely"]:
+        warnings.append(
+            f"{user_mesh.name}: no mouth opening found ({mouth['reason']}): the lips will move but cannot part"
+        )
+    for w in warnings:
+        log.warning(w)
 
     if model is None:
         from scantalk.assets import default_model_path

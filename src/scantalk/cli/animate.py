@@ -127,7 +127,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(summary, indent=2, default=str))
     else:
-        for w in anim.report.get("alignment", {}).get("warnings", []):
+        for w in anim.report.get("warnings", []):
             print(f"warning: {w}", file=sys.stderr)
         for note in result.notes:
             print(f"note: {note}", file=sys.stderr)

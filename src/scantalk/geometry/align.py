@@ -284,3 +284,31 @@ def estimate_alignment(
         t = np.zeros(3)
         steps.append("position kept (already in the model frame)")
     return AlignmentResult(Alignment(s, r, t), unit_name, confident, steps, warnings)
+
+
+def face_likeness(model_vertices: np.ndarray) -> dict[str, float | bool]:
+    """How much the front of a mesh in the model frame looks like a face.
+
+    Measures the nose prominence: along the midline, in 1 cm height bins, how far the
+    front-most midline point stands out of the front-most cheek points 3.5 cm to either
+    side (bins whose cheeks lie more than 5 cm behind the front are ignored). Faces measured
+    here: 2.4-3.5 cm (FLAME, BIWI, Multiface, ARKit, MediaPipe, SFM, scans, a stylised head);
+    a head-sized sphere: under 1 cm; a plane: 0.
+    """
+    v = np.asarray(model_vertices, dtype=np.float64)
+    front = float(v[:, 2].max())
+    bins = np.floor(v[:, 1] / 0.01).astype(np.int64)
+    best = 0.0
+    mid = np.abs(v[:, 0]) < 0.01
+    left = np.abs(v[:, 0] + 0.035) < 0.008
+    right = np.abs(v[:, 0] - 0.035) < 0.008
+    for b in np.unique(bins[mid]):
+        inb = bins == b
+        zs = [v[inb & m, 2] for m in (mid, left, right)]
+        if any(z.size == 0 for z in zs):
+            continue
+        cheek = 0.5 * (zs[1].max() + zs[2].max())
+        if cheek < front - 0.05:
+            continue
+        best = max(best, float(zs[0].max() - cheek))
+    return {"nose_prominence_m": best, "looks_like_face": bool(best > 0.015)}

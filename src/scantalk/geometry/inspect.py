@@ -116,6 +116,13 @@ def _mouth(vertices: np.ndarray, loops: list[dict[str, Any]]) -> dict[str, Any]:
             "candidates": candidates}
 
 
+def find_mouth_opening(vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+    """Whether the mesh has a mouth opening (a mouth-sized inner boundary loop on the midline in the
+    lower front; assumes y up, face towards +z): ``{"likely", "loop", "reason", "candidates", ...}``."""
+    return _mouth(np.asarray(vertices, dtype=np.float64), _loops(np.asarray(vertices, dtype=np.float64),
+                                                                  np.asarray(faces, dtype=np.int64)))
+
+
 def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
     """Counts, defects, units and mouth-opening guess of ``mesh``; JSON-serialisable.
 
