@@ -300,3 +300,16 @@ def test_frozen_offline_whisper_encoder(tiny, tmp_path: Path) -> None:
     n_enc = sum(p.numel() for p in model.audio_encoder.parameters())
     assert n_enc > 7_000_000, "the Whisper tiny.en encoder weights are part of the saved model"
     assert len(list((tmp_path / "whisper" / "features").rglob("*.safetensors"))) == 8
+
+
+def test_decode_frames_trains_on_random_windows_and_still_learns(tiny, tmp_path: Path) -> None:
+    root, info = tiny
+    res = train(_cfg(tiny, epochs=4, decode_frames=4), tmp_path / "win")
+    losses = [h["train_loss"] for h in res.history]
+    assert losses[-1] < 0.8 * losses[0], losses
+    assert all("val_loss" in h for h in res.history)  # validation decodes every frame
+    full = train(_cfg(tiny, epochs=1, val_every=0), tmp_path / "full")
+    win = train(_cfg(tiny, epochs=1, val_every=0, decode_frames=4), tmp_path / "win1")
+    assert win.history[0]["train_loss"] != pytest.approx(full.history[0]["train_loss"], rel=1e-6)
+    with pytest.raises(ConfigError, match="decode_frames"):
+        _cfg(tiny, decode_frames=1)

@@ -218,6 +218,11 @@ class LoopConfig:
             in a step (HuBERT's SpecAugment embedding).
         keep_last_val_predictions: save the validation predictions of the last validation
             as ``OUT/predictions/val_<name>.npy``.
+        decode_frames: decode (and score) only a random contiguous window of this many
+            frames per training step (0 = every frame). The audio encoder and the temporal
+            module still see the whole sequence, so the latents keep their full context;
+            only the per-frame decoder, most of the cost, runs on fewer frames. Validation
+            always decodes every frame.
     """
 
     epochs: int = 200
@@ -234,8 +239,11 @@ class LoopConfig:
     tensorboard: bool = True
     find_unused_parameters: bool = True
     keep_last_val_predictions: bool = False
+    decode_frames: int = 0
 
     def __post_init__(self) -> None:
+        if self.decode_frames < 0 or self.decode_frames == 1:
+            raise ConfigError(f"train.decode_frames must be 0 (all) or >= 2, got {self.decode_frames}")
         if self.epochs < 0:
             raise ConfigError(f"train.epochs must be >= 0, got {self.epochs}")
         if self.val_every < 0 or self.save_every_steps < 0 or self.max_steps < 0:

@@ -311,13 +311,20 @@ class StepModule(torch.nn.Module):
         num_frames: int,
         waveform: torch.Tensor | None = None,
         features: torch.Tensor | None = None,
+        frame_window: tuple[int, int] | None = None,
     ) -> torch.Tensor:
-        """``template`` (V, 3), ``waveform`` (N,) or ``features`` (T, D) -> vertices (T, V, 3)."""
+        """``template`` (V, 3), ``waveform`` (N,) or ``features`` (T, D) -> vertices (T, V, 3).
+
+        ``frame_window = (a, b)`` decodes only frames a..b-1 (after the temporal module has
+        seen every frame) and returns (b - a, V, 3).
+        """
         model = self.model
         if features is not None:
             latent = model.audio_latent_from_features(features.unsqueeze(0))[0]
         else:
             latent = model.encode_audio(waveform.unsqueeze(0), num_frames)[0]
+        if frame_window is not None:
+            latent = latent[frame_window[0] : frame_window[1]]
         geometry = model.encode_mesh(template, ops)
         if self.frame_chunk and latent.shape[0] > self.frame_chunk and torch.is_grad_enabled():
             from torch.utils.checkpoint import checkpoint
@@ -815,6 +822,12 @@ class Trainer:
                 self.shard_log[-1].append(f"{sample['dataset']}/{sample['name']}")
             seed_everything(_step_seed(cfg.train.seed, self.info.rank, self.micro_step))
             batch = self._prepare(sample, feature_cache)
+            k = cfg.train.decode_frames
+            n_frames = min(batch["inputs"]["num_frames"], batch["target"].shape[0])
+            if k and n_frames > k:
+                a = int(torch.randint(0, n_frames - k + 1, (1,)).item())
+                batch["inputs"]["frame_window"] = (a, a + k)
+                batch["target"] = batch["target"][a : a + k]
             sync = nullcontext() if (boundary or not self.info.distributed) else self.train_module.no_sync()
             with sync:
                 pred = self.train_module(**batch["inputs"])
