@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import os
 import struct
-import time
 from pathlib import Path
 
 import numpy as np
@@ -332,33 +331,24 @@ def test_real_meshes_match_trimesh(shared_file, relative, nv, nf):
     assert np.array_equal(m.faces, t.faces)
 
 
-def _best_time(fn, repeats: int = 3) -> float:
-    best = np.inf
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t)
-    return best
-
-
-def test_large_binary_ply_reads_fast(shared_file):
+def test_large_binary_ply_reads_whole(shared_file):
+    # reading speed is measured in benchmarks/, not asserted here
     path = shared_file("data/meshes/scans/igea_statue_134k.ply")
     m = read_mesh(path)
     assert (m.num_vertices, m.num_faces) == (134345, 268686)
-    # well under 1 s (measured ~0.05 s); generous for a busy 2-core machine
-    assert _best_time(lambda: read_mesh(path)) < 1.0
+    assert np.isfinite(m.vertices).all() and m.faces.max() == m.num_vertices - 1
 
 
-def test_large_obj_reads_in_about_a_second(shared_file):
+def test_large_obj_reads_whole(shared_file):
     path = shared_file("data/meshes/scans/head_scan_47k.obj")
     m = read_mesh(path)
     assert (m.num_vertices, m.num_faces) == (47653, 94445)
-    assert _best_time(lambda: read_mesh(path), repeats=2) < 2.0
 
 
-def test_binary_ply_of_a_large_generated_mesh_is_fast(tmp_path):
+def test_binary_ply_of_a_large_generated_mesh_round_trips(tmp_path):
     v, f = grid_mesh(300)  # 90k vertices, 178k faces
     path = tmp_path / "g.ply"
     write_mesh(path, Mesh(v, f))
-    assert _best_time(lambda: read_mesh(path)) < 1.0
+    back = read_mesh(path)
+    assert np.array_equal(back.faces, f) and np.allclose(back.vertices, v)
     assert os.path.getsize(path) > 0

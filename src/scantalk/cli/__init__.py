@@ -17,7 +17,14 @@ from scantalk.errors import ScanTalkError
 
 #: sub-command name -> module under scantalk.cli
 COMMANDS: dict[str, str] = {
+    "evaluate": "scantalk.cli.evaluate",
+    "animate": "scantalk.cli.animate",
     "inspect": "scantalk.cli.inspect_cmd",
+    "train": "scantalk.cli.train",
+    "export": "scantalk.cli.export_cmd",
+    "import-checkpoint": "scantalk.cli.import_checkpoint",
+    "synth": "scantalk.cli.synth",
+    "head": "scantalk.cli.head",
 }
 
 
