@@ -83,39 +83,49 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
     ap.add_argument("--threads", type=int, default=2, help="BLAS/torch threads (default 2)")
     ap.add_argument("--quick", action="store_true", help="only the 5 s cases on FLAME and the 47k scan")
+    ap.add_argument("--cases", default=None,
+                    help="comma-separated MESH:SECONDS pairs, e.g. FLAME_sample:60,head_scan_47k:5 "
+                         f"(meshes: {', '.join(MESHES)}); default: every mesh at 5 and 60 s")
     args = ap.parse_args()
     if not SHARED.exists():
         print(f"needs {SHARED} (real meshes and speech); skipping", file=sys.stderr)
         return 0
-    durations = [5.0] if args.quick else [5.0, 60.0]
-    meshes = dict(list(MESHES.items())[:2]) if args.quick else MESHES
+    if args.cases:
+        plan = [(c.split(":")[0], float(c.split(":")[1])) for c in args.cases.split(",")]
+    else:
+        durations = [5.0] if args.quick else [5.0, 60.0]
+        meshes = list(MESHES)[:2] if args.quick else list(MESHES)
+        plan = [(m, d) for m in meshes for d in durations]
     cases = []
+    seen: set[str] = set()
     with tempfile.TemporaryDirectory() as cache:
-        for name, rel in meshes.items():
-            for seconds in durations:
-                r = run_case(SHARED / rel, seconds, args.threads, Path(cache))
-                t = r["timings"]
-                row = {
-                    "mesh": name, "vertices": r["vertices"], "audio_s": seconds, "frames": r["frames"],
-                    "threads": args.threads, "total_s": r["animate_s"] + r["export_s"],
-                    "operators_s": t.get("operators_s"), "mesh_encoder_s": t.get("mesh_encoder_s"),
-                    "audio_encoder_s": t.get("audio_encoder_s"), "decoder_s": t.get("decoder_s"),
-                    "other_s": r["animate_s"] - sum(t.get(k, 0.0) for k in
-                                                    ("operators_s", "mesh_encoder_s", "audio_encoder_s", "decoder_s")),
-                    "export_npz_s": r["export_s"], "import_s": r["import_s"],
-                    "real_time_factor": (r["animate_s"] + r["export_s"]) / seconds,
-                    "peak_rss_mb": r["peak_rss_mb"],
-                    "operator_cache": "cold" if seconds == durations[0] else "warm",
-                }
-                cases.append(row)
-                print(
-                    f"{name:18s} V={row['vertices']:6d} audio={seconds:5.0f}s T={row['frames']:5d} "
-                    f"total={row['total_s']:7.2f}s (ops {row['operators_s']:.2f}, mesh-enc {row['mesh_encoder_s']:.2f}, "
-                    f"audio {row['audio_encoder_s']:.2f}, dec {row['decoder_s']:.2f}, other {row['other_s']:.2f}, "
-                    f"npz {row['export_npz_s']:.2f}) RTF={row['real_time_factor']:.2f} peak={row['peak_rss_mb']:.0f} MB "
-                    f"[{row['operator_cache']} cache]",
-                    flush=True,
-                )
+        for name, seconds in plan:
+            rel = MESHES[name]
+            cold = name not in seen
+            seen.add(name)
+            r = run_case(SHARED / rel, seconds, args.threads, Path(cache))
+            t = r["timings"]
+            row = {
+                "mesh": name, "vertices": r["vertices"], "audio_s": seconds, "frames": r["frames"],
+                "threads": args.threads, "total_s": r["animate_s"] + r["export_s"],
+                "operators_s": t.get("operators_s"), "mesh_encoder_s": t.get("mesh_encoder_s"),
+                "audio_encoder_s": t.get("audio_encoder_s"), "decoder_s": t.get("decoder_s"),
+                "other_s": r["animate_s"] - sum(t.get(k, 0.0) for k in
+                                                ("operators_s", "mesh_encoder_s", "audio_encoder_s", "decoder_s")),
+                "export_npz_s": r["export_s"], "import_s": r["import_s"],
+                "real_time_factor": (r["animate_s"] + r["export_s"]) / seconds,
+                "peak_rss_mb": r["peak_rss_mb"],
+                "operator_cache": "cold" if cold else "warm",
+            }
+            cases.append(row)
+            print(
+                f"{name:18s} V={row['vertices']:6d} audio={seconds:5.0f}s T={row['frames']:5d} "
+                f"total={row['total_s']:7.2f}s (ops {row['operators_s']:.2f}, mesh-enc {row['mesh_encoder_s']:.2f}, "
+                f"audio {row['audio_encoder_s']:.2f}, dec {row['decoder_s']:.2f}, other {row['other_s']:.2f}, "
+                f"npz {row['export_npz_s']:.2f}) RTF={row['real_time_factor']:.2f} peak={row['peak_rss_mb']:.0f} MB "
+                f"[{row['operator_cache']} cache]",
+                flush=True,
+            )
     if args.json:
         args.json.write_text(json.dumps({"cases": cases}, indent=2))
     return 0

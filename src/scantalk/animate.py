@@ -124,10 +124,10 @@ def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.
     if text is not None:
         if audio is not None:
             raise ConfigError("give either an audio file or --text, not both")
-        from scantalk.data.synthetic.speech import synthesize
+        from scantalk.data.synthetic.speech import Voice, synthesize
 
-        speech = synthesize(text, voice=voice or "en-us")
-        return load_audio_array(speech.samples, speech.sample_rate), None
+        speech = synthesize(text, Voice(voice or "en-us"), sample_rate=SAMPLE_RATE)
+        return load_audio_array(speech.audio, speech.sample_rate), None
     if audio is None:
         raise ConfigError("no audio: give an audio file or text to synthesise")
     if isinstance(audio, (str, Path)):

@@ -1,0 +1,62 @@
+"""The README's main job: the embedded default model animates a procedural face from synthesised speech."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from scantalk.assets import default_model_path
+from scantalk.cli import main
+
+needs_espeak = pytest.mark.skipif(
+    shutil.which("espeak-ng") is None and not any(
+        __import__("pathlib").Path(p).exists()
+        for p in ("/usr/lib/x86_64-linux-gnu/libespeak-ng.so.1", "/usr/lib/aarch64-linux-gnu/libespeak-ng.so.1")
+    ),
+    reason="needs espeak-ng (apt-get install espeak-ng)",
+)
+
+
+def test_default_model_is_small_and_documented():
+    path = default_model_path()
+    doc = json.loads((path / "config.json").read_text())
+    assert doc["audio_weights"] == "pretrained"  # Whisper comes from the installed package
+    assert (path / "model.safetensors").stat().st_size < 5_000_000
+    card = (path / "README.md").read_text()
+    assert "Measured quality" in card and "LVE" in card
+
+
+@pytest.mark.slow
+@needs_espeak
+def test_readme_main_job_head_then_animate_text_to_video(tmp_path):
+    import av
+
+    face = tmp_path / "face.ply"
+    out = tmp_path / "talk.mp4"
+    assert main(["head", str(face)]) == 0
+    assert main(["animate", str(face), "--text", "Put the big map back on the table, please.", "-o", str(out), "-q"]) == 0
+    with av.open(str(out)) as container:
+        kinds = {s.type for s in container.streams}
+        assert {"video", "audio"} <= kinds
+        assert container.duration / 1e6 > 1.0
+
+
+@pytest.mark.slow
+@needs_espeak
+def test_default_model_opens_the_mouth_on_speech_and_not_on_silence(tmp_path):
+    from scantalk.animate import animate
+    from scantalk.data.synthetic.head import procedural_head
+    from scantalk.data.synthetic.rig import locate_mouth
+
+    face = procedural_head(seed=5, resolution=3000)
+    mouth = locate_mouth(face)
+    up, lo = mouth.centre_pair(face.vertices)
+    speech = animate(face, text="Bob bought a large map. Papa opens the box.")
+    gap = speech.vertices[:, up, 1] - speech.vertices[:, lo, 1]
+    silent = animate(face, (np.zeros(32000, np.float32), 16000))
+    gap_silent = silent.vertices[:, up, 1] - silent.vertices[:, lo, 1]
+    assert np.ptp(gap) > 2e-3  # the lips move by millimetres on speech
+    assert np.ptp(gap) > 3 * np.ptp(gap_silent)  # and much less on silence
