@@ -197,7 +197,16 @@ def _real_speech(model_dir: Path) -> dict:
                 x = frames[0, ids, 0]
                 keep = np.abs(x - mouth.centre[0]) <= 0.5 * mouth.half_width
                 return ids[keep] if keep.any() else ids
-            s = lipsync_scores(frames, central(mouth.upper), central(mouth.lower), phones, anim.fps)
+            upper, lower = central(mouth.upper), central(mouth.lower)
+            if np.intersect1d(upper, lower).size or not mouth.has_opening:
+                # closed lips share their vertices: measure the lip bulges 2-12 mm above and below the line
+                v0 = frames[0]
+                near = (np.abs(v0[:, 0] - mouth.centre[0]) <= 0.5 * mouth.half_width) & \
+                       (v0[:, 2] > mouth.centre[2] - 0.01)
+                dy = v0[:, 1] - mouth.centre[1]
+                upper = np.flatnonzero(near & (dy > 0.002) & (dy < 0.012))
+                lower = np.flatnonzero(near & (dy < -0.002) & (dy > -0.012))
+            s = lipsync_scores(frames, upper, lower, phones, anim.fps)
             s["seconds"] = elapsed
             s["audio_s"] = anim.duration_s
             rows[clip] = s
@@ -269,18 +278,29 @@ with the project's own trainer (`configs/default_model.toml`) on this project's 
   (`"audio_weights": "pretrained"` in config.json); `load_model` rebuilds them from the installed package.
 - **Data**: `scantalk synth` procedural talking faces (espeak-ng speech, phoneme-timed coarticulated articulation,
   a harmonic-field jaw/lip rig) on the real neutral faces of VOCAset (FLAME topology, 8 train subjects), BIWI_6
-  (10 train subjects) and Multiface (9 train subjects) plus 10 procedural heads; the published subject splits.
-  360 training sequences, 48 validation; the held-out test voices, sentences, identities and unseen topologies
-  are scored below. This is procedural, not captured motion (see docs/synthetic.md).
-- **Training**: Adam lr 5e-4, loss MSE + lip-weighted MSE + 0.5 velocity (along time), one sequence per step,
-  a random 16-frame decoder window per step (the BiLSTM sees the whole sequence); {tr.get('step', tr.get('logged_steps', '?'))}
-  optimiser steps in {tr.get('wall_hours', float('nan')):.2f} h on 2 shared CPU cores; training loss
-  {tr.get('loss_first_50', float('nan')):.3g} -> {tr.get('loss_last_50', float('nan')):.3g} (m^2, first / last 50 steps).
+  (10 train subjects) and Multiface (8 train subjects: 20190529 of the published nine is not available here) plus 8
+  procedural heads; the published subject splits. 360 training sequences, 48 validation; the held-out test voices,
+  sentences, identities and unseen topologies are scored below. This is procedural, not captured motion
+  (see docs/synthetic.md).
+- **Training**: Adam, one sequence per step, a random 16-frame decoder window per step (the BiLSTM sees the whole
+  sequence), loss MSE + lip-weighted MSE + velocity (differences along time). Stage 1: 600 steps at lr 5e-4 with
+  velocity weight 0.5 (it learns the mean face motion; its output hardly followed the audio). Stage 2 (the shipped
+  weights): {tr.get('step', tr.get('logged_steps', '?'))} steps (3 epochs) at lr 1e-3 with velocity weight 5, from stage 1,
+  {tr.get('wall_hours', float('nan')):.2f} h on 2 CPU cores; training loss {tr.get('loss_first_50', float('nan')):.3g} ->
+  {tr.get('loss_last_50', float('nan')):.3g} (m^2, first / last 50 steps). That is about 4.7 epochs in all, against the
+  paper's 200: the model is small-budget and its motion is too small (see below).
 - **Input**: any face mesh, put in the model frame (metres, y up, +z front) by `scantalk animate`; 30 fps by default.
 
 ## Measured quality
 
 {quality_tables(quality)}
+
+Reading the numbers: on held-out procedural sequences the model beats the static face on LVE for every family,
+seen and unseen topologies alike (10-22 % lower), but its MVE is higher than the static face's: it moves the
+whole face a little (about 0.9 mm on average) where only the mouth and jaw should move. On real speech the mouth
+opening follows the phones (r = 0.79-0.80 on every mesh, the raw scan included) and about half of the p/b/m
+closures are reached, but the opening is under 1 mm where the training motion reaches about 10 mm: the model
+under-articulates. More training (the recipe runs on; the paper trains 200 epochs) is the first thing to try.
 
 ## Licence notes
 
