@@ -174,9 +174,13 @@ def _real_speech(model_dir: Path) -> dict:
     from scantalk.evaluate.lipsync import lipsync_scores
     from scantalk.geometry.mesh import Mesh
 
+    from scantalk.geometry.io import read_mesh
+    from scantalk.geometry.repair import repair_mesh
+
     out = {}
     for mesh_label, rel in REAL_MESHES.items():
         rows = {}
+        fixed = repair_mesh(read_mesh(SHARED / rel))  # the vertices the model saw, once per mesh
         for clip, audio in REAL_SPEECH.items():
             phones = read_phone_alignment(SHARED / "data" / "audio" / "alignments" / f"{clip}.tsv")
             t0 = time.perf_counter()
@@ -186,10 +190,6 @@ def _real_speech(model_dir: Path) -> dict:
             al = anim.report["alignment"]["transform"]
             scale, rot, tr = al["scale"], np.asarray(al["rotation"]), np.asarray(al["translation"])
             frames = scale * anim.vertices.astype(np.float64) @ rot.T + tr
-            from scantalk.geometry.io import read_mesh
-            from scantalk.geometry.repair import repair_mesh
-
-            fixed = repair_mesh(read_mesh(SHARED / rel))
             frames = frames[:, fixed.vertex_map]
             mouth = locate_mouth(Mesh(frames[0], fixed.mesh.faces))
             # the central half of each lip arc

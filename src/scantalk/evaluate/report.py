@@ -10,12 +10,12 @@ import csv
 import io
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+
+from scantalk.atomic import atomic_save_npy, atomic_write_text
 
 __all__ = ["format_table", "write_json", "write_csv", "atomic_write_text", "save_array"]
 
@@ -25,36 +25,11 @@ CSV_COLUMNS = (
 )
 
 
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    p = Path(path)
-    p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
-
-
 def save_array(path: str | Path, array: np.ndarray) -> Path:
-    """``np.save`` through a temporary file and ``os.replace`` (no partial files after a crash)."""
+    """``np.save`` (no pickle) atomically, creating the folder (no partial files after a crash)."""
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{p.stem}.", suffix=".npy", dir=p.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, np.asarray(array), allow_pickle=False)
-        os.replace(tmp, p)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return p
+    return atomic_save_npy(p, array)
 
 
 def _json_default(obj: Any) -> Any:
@@ -79,6 +54,7 @@ def write_json(path: str | Path, report: dict[str, Any]) -> Path:
             return [clean(v) for v in x]
         return x
 
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, json.dumps(clean(report), indent=2, default=_json_default) + "\n")
 
 
@@ -89,6 +65,7 @@ def write_csv(path: str | Path, rows: list[dict[str, Any]]) -> Path:
     w.writeheader()
     for row in rows:
         w.writerow({k: ("" if row.get(k) is None else row.get(k)) for k in CSV_COLUMNS})
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
     return atomic_write_text(path, buf.getvalue())
 
 

@@ -27,15 +27,21 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
 
+from scantalk.atomic import atomic_path
 from scantalk.errors import MeshError
-from scantalk.geometry.operators import EpsMode, Method, SurfaceOperators, compute_operators, validate_inputs
+from scantalk.geometry.operators import (
+    EpsMode,
+    Method,
+    SurfaceOperators,
+    compute_operators,
+    validate_inputs,
+)
 
 __all__ = ["FORMAT_VERSION", "OperatorCache", "get_operators", "default_cache_dir", "operator_key"]
 
@@ -195,19 +201,9 @@ class OperatorCache:
             "report": _jsonable(ops.report),
         }
         path = self.path_for(key)
-        fd, tmp = tempfile.mkstemp(prefix=f".{key[:16]}.", suffix=".tmp", dir=self.directory)
-        try:
-            with os.fdopen(fd, "wb") as fh:
+        with atomic_path(path, fsync=True) as tmp:
+            with open(tmp, "wb") as fh:
                 np.savez(fh, meta=np.array(json.dumps(meta)), checksum=np.array(_digest(arrays)), **arrays)
-                fh.flush()
-                os.fsync(fh.fileno())
-            os.replace(tmp, path)
-        except BaseException:
-            try:
-                os.unlink(tmp)
-            except OSError:
-                pass
-            raise
         return path
 
     # -- the public API ------------------------------------------------------------------------

@@ -27,7 +27,6 @@ from __future__ import annotations
 import os
 import re
 import struct
-import tempfile
 import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.atomic import atomic_write_bytes
 from scantalk.errors import MeshError
 from scantalk.geometry.mesh import Mesh
 
@@ -711,16 +711,9 @@ def _atomic_write(path: Path, payload: bytes) -> None:
     directory = path.parent if str(path.parent) else Path(".")
     if not directory.is_dir():
         raise _fail(path, f"cannot write: directory {directory} does not exist")
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=directory)
     try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(payload)
-        os.replace(tmp, path)
+        atomic_write_bytes(path, payload)
     except OSError as exc:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
         raise _fail(path, f"cannot write: {exc.strerror or exc}") from exc
 
 

@@ -21,15 +21,19 @@ import datetime as _dt
 import hashlib
 import json
 import os
-import tempfile
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import torch
 
+from scantalk.atomic import atomic_path, atomic_write_bytes
 from scantalk.errors import CheckpointError, ConfigError
-from scantalk.nn.reference_keys import infer_reference_config, is_reference_state_dict, reference_to_ours
+from scantalk.nn.reference_keys import (
+    infer_reference_config,
+    is_reference_state_dict,
+    reference_to_ours,
+)
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 
 __all__ = [
@@ -54,32 +58,11 @@ CARD_NAME = "README.md"
 # writing
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-
-
 def _atomic_save_safetensors(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, str]) -> None:
     from safetensors.torch import save_file
 
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        with open(tmp, "rb+") as fh:
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(path, fsync=True) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def _portable_config(model: ScanTalk) -> ScanTalkConfig:
@@ -154,7 +137,7 @@ def save_checkpoint(model: ScanTalk, directory: str | os.PathLike[str], card: st
     }
     _atomic_save_safetensors(out / WEIGHTS_NAME, state, meta)
     text = card if card is not None else _default_card(cfg, n_params, None)
-    _atomic_write_bytes(out / CARD_NAME, text.encode("utf-8"))
+    atomic_write_bytes(out / CARD_NAME, text.encode("utf-8"), fsync=True)
     from scantalk import __version__
 
     doc: dict[str, Any] = {
@@ -172,7 +155,7 @@ def save_checkpoint(model: ScanTalk, directory: str | os.PathLike[str], card: st
         payload = json.dumps(doc, indent=2, sort_keys=True)
     except (TypeError, ValueError) as exc:
         raise CheckpointError(f"checkpoint extra metadata is not JSON-serialisable: {exc}") from exc
-    _atomic_write_bytes(out / CONFIG_NAME, payload.encode("utf-8"))
+    atomic_write_bytes(out / CONFIG_NAME, payload.encode("utf-8"), fsync=True)
     return out
 
 

@@ -26,7 +26,6 @@ import json
 import logging
 import os
 import struct
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +33,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from scantalk.atomic import atomic_path
 from scantalk.errors import CheckpointError
 
 __all__ = [
@@ -326,14 +326,8 @@ def _atomic_save(tensors: dict[str, torch.Tensor], metadata: dict[str, str], des
     from safetensors.torch import save_file
 
     dest.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=dest.name + ".", suffix=".tmp", dir=dest.parent)
-    os.close(fd)
-    try:
-        save_file(tensors, tmp, metadata=metadata)
-        os.replace(tmp, dest)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with atomic_path(dest) as tmp:
+        save_file(tensors, str(tmp), metadata=metadata)
 
 
 def load_whisper_encoder_weights(

@@ -19,8 +19,6 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +26,8 @@ import numpy as np
 import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, save_file
+
+from scantalk.atomic import atomic_path
 
 __all__ = ["FeatureCache", "encoder_fingerprint", "waveform_hash", "run_frozen_encoder"]
 
@@ -174,13 +174,6 @@ class FeatureCache:
             "encoder_config": self._config_json,
             "num_frames": str(int(num_frames)),
         }
-        fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix=".safetensors", dir=self.directory)
-        os.close(fd)
-        try:
-            save_file({"features": feats}, tmp, metadata=meta)
-            os.replace(tmp, path)
-        except BaseException:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-            raise
+        with atomic_path(path, suffix=".safetensors") as tmp:
+            save_file({"features": feats}, str(tmp), metadata=meta)
         return feats

@@ -56,6 +56,7 @@ import numpy as np
 import torch
 from safetensors.torch import load_file, save_file
 
+from scantalk.atomic import atomic_write_text
 from scantalk.errors import CheckpointError, ConfigError, DataError, ScanTalkError
 from scantalk.train.config import DatasetSpec, TrainConfig, config_to_dict
 from scantalk.train.distributed import (
@@ -107,17 +108,7 @@ def _step_seed(seed: int, rank: int, micro_step: int) -> int:
 
 def _atomic_write_text(path: Path, text: str) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_text(path, text, fsync=True)
 
 
 def _swap_in_directory(tmp: Path, target: Path) -> None:

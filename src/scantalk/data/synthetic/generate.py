@@ -25,19 +25,28 @@ from __future__ import annotations
 import json
 import logging
 import os
-import tempfile
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from scantalk.data.synthetic.articulation import PARAMS, Style, num_frames_for_duration, phones_to_tracks
+from scantalk.atomic import atomic_path, atomic_save_npy, atomic_write_text
+from scantalk.data.synthetic.articulation import (
+    PARAMS,
+    Style,
+    num_frames_for_duration,
+    phones_to_tracks,
+)
 from scantalk.data.synthetic.head import TRIANGULATIONS, procedural_head
-from scantalk.data.synthetic.render import _file_mode
 from scantalk.data.synthetic.rig import FaceRig
 from scantalk.data.synthetic.sentences import sentences as draw_sentences
-from scantalk.data.synthetic.speech import SAMPLE_RATE, Voice, english_voices, synthesize
+from scantalk.data.synthetic.speech import (
+    SAMPLE_RATE,
+    Voice,
+    english_voices,
+    synthesize,
+)
 from scantalk.data.synthetic.transfer import Correspondence, decimate
 from scantalk.errors import ConfigError, DataError
 from scantalk.geometry.mesh import Mesh
@@ -235,45 +244,11 @@ def _allocate(n: int, ids: list[Identity]) -> list[str]:
     return [s for s, c in zip(have, counts) for _ in range(int(c))]
 
 
-def _atomic_save_npy(path: Path, arr: np.ndarray) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".npy")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.save(fh, arr, allow_pickle=False)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def _write_wav(path: Path, audio: np.ndarray, sample_rate: int) -> None:
     import soundfile
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".wav")
-    os.close(fd)
-    try:
-        soundfile.write(tmp, np.clip(audio, -1.0, 1.0), sample_rate, subtype="PCM_16", format="WAV")
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path, suffix=".wav") as tmp:
+        soundfile.write(str(tmp), np.clip(audio, -1.0, 1.0), sample_rate, subtype="PCM_16", format="WAV")
 
 
 #: silence added before / after each utterance (s), so that sequences start and end at rest
@@ -444,16 +419,16 @@ def write_dataset(cfg: SynthConfig) -> dict:
                                "vertices": i.mesh.num_vertices, "rig": i.rig_kind, "base": i.base, **i.extra}
                        for i in ids},
     }
-    _atomic_text(root / "dataset.json", json.dumps(summary, indent=1))
+    atomic_write_text(root / "dataset.json", json.dumps(summary, indent=1))
     return summary
 
 
 def _write_sequence(folder: Path, audio: np.ndarray, verts: np.ndarray, tracks: np.ndarray, meta: dict) -> None:
     folder.mkdir(parents=True, exist_ok=True)
     _write_wav(folder / "audio.wav", audio, SAMPLE_RATE)
-    _atomic_save_npy(folder / "vertices.npy", np.ascontiguousarray(verts, dtype=np.float32))
-    _atomic_save_npy(folder / "articulation.npy", np.ascontiguousarray(tracks, dtype=np.float32))
-    _atomic_text(folder / "meta.json", json.dumps(meta, indent=1))
+    atomic_save_npy(folder / "vertices.npy", np.ascontiguousarray(verts, dtype=np.float32))
+    atomic_save_npy(folder / "articulation.npy", np.ascontiguousarray(tracks, dtype=np.float32))
+    atomic_write_text(folder / "meta.json", json.dumps(meta, indent=1))
 
 
 def _write_real(cfg: SynthConfig, root: Path, ids: list[Identity], by_key: dict[str, Identity],

@@ -7,14 +7,13 @@ the camera, written to 8-bit PNG with zlib + struct (no imaging library needed).
 
 from __future__ import annotations
 
-import os
 import struct
-import tempfile
 import zlib
 from pathlib import Path
 
 import numpy as np
 
+from scantalk.atomic import atomic_write_bytes
 from scantalk.errors import ExportError, MeshError
 
 _VIEWS = {
@@ -99,13 +98,6 @@ def render(vertices: np.ndarray, faces: np.ndarray, *, view: str = "front", size
     return (np.clip(img, 0, 1) * 255 + 0.5).astype(np.uint8).reshape(size, size, 3)
 
 
-def _file_mode() -> int:
-    """0o666 minus the process umask (what a plain open() would give; mkstemp makes 0o600)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def write_png(path: str | Path, image: np.ndarray) -> None:
     """Write an (H, W, 3) or (H, W) uint8 image as PNG (atomically)."""
     img = np.asarray(image)
@@ -126,16 +118,7 @@ def write_png(path: str | Path, image: np.ndarray) -> None:
            + chunk(b"IDAT", zlib.compress(raw, 9)) + chunk(b"IEND", b""))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=".png")
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(png)
-        os.chmod(tmp, _file_mode())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    atomic_write_bytes(path, png)
 
 
 def contact_sheet(images: list[list[np.ndarray]], pad: int = 4) -> np.ndarray:
