@@ -38,7 +38,7 @@ import numpy as np
 t0 = time.perf_counter()
 import torch
 torch.set_num_threads(int(sys.argv[4]))
-from scantalk.animate import animate
+from scantalk.pipeline import animate
 from scantalk.data.audio import load_audio
 import_s = time.perf_counter() - t0
 mesh, seconds, out = sys.argv[1], float(sys.argv[2]), sys.argv[3]

@@ -193,15 +193,14 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
     _set_threads(int(spec["threads"]))
     import torch
 
-    from scantalk.nn.audio import num_frames_for
-
+    from scantalk.frames import num_frames
     from scantalk.nn.diffusion_net import TorchOperators
 
     surf = _Surf(spec["operators"])
     ops = TorchOperators.from_surface(surf)
     tmpl = torch.from_numpy(surf.verts).float()
     wav = _waveform(AUDIO_SECONDS)
-    frames = num_frames_for(wav.shape[0], FPS)
+    frames = num_frames(wav.shape[0], FPS)
     res: dict[str, Any] = {"vertices": int(tmpl.shape[0]), "frames": frames}
     kind = spec["kind"]
     repeats = int(spec.get("repeats", 1))

@@ -114,7 +114,7 @@ def _family(name: str) -> str:
 
 def _procedural_metrics(run: Path) -> dict:
     """LVE/MVE/FDD of the model and of a static face on the benchmark splits, per family."""
-    from scantalk.animate import predict_displacements
+    from scantalk.nn.inference import predict_displacements
     from scantalk.assets import default_model_path
     from scantalk.data.datasets import GenericDataset
     from scantalk.evaluate.metrics import compute_metrics
@@ -168,7 +168,7 @@ def _procedural_metrics(run: Path) -> dict:
 
 
 def _real_speech(model_dir: Path) -> dict:
-    from scantalk.animate import animate
+    from scantalk.pipeline import animate
     from scantalk.data.alignments import read_phone_alignment
     from scantalk.data.synthetic.rig import locate_mouth
     from scantalk.evaluate.lipsync import lipsync_scores

@@ -49,3 +49,13 @@ def grid_mesh(n: int = 10, size: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, 1:].ravel(), idx[1:, :-1].ravel()
     f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)]).astype(np.int64)
     return v, f
+
+
+def reference_num_frames(num_samples: int, fps: float) -> int:
+    """The published ScanTalk ``predict`` frame count, int(n50 / 50 * fps), to reproduce its golden vectors.
+
+    scantalk itself uses one rule, :func:`scantalk.frames.num_frames` (round(seconds * fps)).
+    """
+    from scantalk.nn.audio import cnn_output_length
+
+    return int(cnn_output_length(num_samples) / 50.0 * fps)

@@ -9,11 +9,14 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from scantalk.animate import _blend_weights, _window_plan, animate
-from scantalk.cli import main
+import scantalk
+from scantalk.cli import join_axis_values, main
 from scantalk.errors import AudioError, ExportError, MeshError
+from scantalk.export import read_npz
 from scantalk.geometry.io import write_mesh
 from scantalk.geometry.mesh import Mesh
+from scantalk.nn.inference import blend_weights, window_plan
+from scantalk.pipeline import animate
 
 
 @pytest.fixture(scope="module")
@@ -102,13 +105,13 @@ def test_long_audio_is_windowed_and_blended_without_seams(face, tiny_model_dir):
 
 @pytest.mark.parametrize("total,window,overlap", [(10, 30, 6), (100, 30, 6), (301, 60, 9), (61, 30, 10)])
 def test_window_plan_covers_every_frame_and_weights_sum_to_one(total, window, overlap):
-    plan = _window_plan(total, 30.0, window / 30.0, overlap / 30.0)
+    plan = window_plan(total, 30.0, window / 30.0, overlap / 30.0)
     assert plan[0][0] == 0 and plan[-1][1] == total
     acc = np.zeros(total)
     for i, (a, b) in enumerate(plan):
         ramp_in = plan[i - 1][1] - a if i else 0
         ramp_out = b - plan[i + 1][0] if i + 1 < len(plan) else 0
-        acc[a:b] += _blend_weights(b - a, ramp_in, ramp_out)
+        acc[a:b] += blend_weights(b - a, ramp_in, ramp_out)
     assert acc.min() > 0.99 or len(plan) == 1
     assert np.all(acc > 0)
 
@@ -217,3 +220,31 @@ def test_export_errors_are_export_errors(face, tiny_model_dir, tmp_path):
     anim = animate(face, (_speech(0.5), 16000), model=tiny_model_dir)
     with pytest.raises(ExportError):
         anim.save(tmp_path / "anim.unknown-ext")
+
+
+def test_package_animate_is_callable_again_after_touching_animation(face, tiny_model_dir):
+    wave = (_speech(0.5), 16000)
+    first = scantalk.animate(face, wave, model=tiny_model_dir)
+    assert isinstance(first, scantalk.Animation)
+    second = scantalk.animate(face, wave, model=tiny_model_dir)  # once failed: the module shadowed the function
+    np.testing.assert_allclose(first.vertices, second.vertices, atol=1e-6)
+
+
+def test_signed_axis_values_parse_in_the_documented_spelling():
+    assert join_axis_values(["animate", "m.obj", "--up", "+z", "--forward", "-y", "-o", "x.npz"]) == [
+        "animate", "m.obj", "--up=+z", "--forward=-y", "-o", "x.npz"]
+    assert join_axis_values(["--forward", "-o"]) == ["--forward", "-o"]  # not an axis: left alone
+
+
+def test_cli_accepts_forward_minus_axis_and_stores_an_absolute_audio_path(face, tiny_model_dir, tmp_path, monkeypatch):
+    # the face rotated so that it looks along -y with z up
+    rot = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
+    mesh_path = tmp_path / "face_zup.ply"
+    write_mesh(mesh_path, Mesh(face.vertices @ rot.T, face.faces))
+    sf.write(tmp_path / "speech.wav", _speech(0.5), 16000)
+    monkeypatch.chdir(tmp_path)
+    rc = main(["animate", "face_zup.ply", "speech.wav", "-o", "out.npz", "--model", str(tiny_model_dir),
+               "--up", "+z", "--forward", "-y", "-q"])
+    assert rc == 0
+    saved = read_npz(tmp_path / "out.npz")
+    assert Path(saved.audio_path).is_absolute() and Path(saved.audio_path) == tmp_path / "speech.wav"

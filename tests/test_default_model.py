@@ -48,7 +48,7 @@ def test_readme_main_job_head_then_animate_text_to_video(tmp_path):
 @pytest.mark.slow
 @needs_espeak
 def test_default_model_opens_the_mouth_on_speech_and_not_on_silence(tmp_path):
-    from scantalk.animate import animate
+    from scantalk.pipeline import animate
     from scantalk.data.synthetic.head import procedural_head
     from scantalk.data.synthetic.rig import locate_mouth
 

@@ -23,15 +23,15 @@ from scantalk.errors import (
     ScanTalkError,
 )
 
-__version__ = "0.1.0"
+from scantalk._version import __version__
 
 _LAZY = {
     "read_mesh": "scantalk.geometry.io",
     "write_mesh": "scantalk.geometry.io",
     "Mesh": "scantalk.geometry.mesh",
     "load_model": "scantalk.nn.checkpoint",
-    "animate": "scantalk.animate",
-    "Animation": "scantalk.animate",
+    "animate": "scantalk.pipeline",
+    "Animation": "scantalk.animation",
 }
 
 __all__ = [

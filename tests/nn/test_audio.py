@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from scantalk.errors import AudioError, CheckpointError, ConfigError, ScanTalkError
+from scantalk.frames import num_frames
 from scantalk.nn.audio import (
     KINDS,
     AudioEncoder,
@@ -21,8 +22,8 @@ from scantalk.nn.audio import (
     log_mel_spectrogram,
     mel_filter_bank,
     normalize_waveform,
-    num_frames_for,
 )
+from tests.helpers import reference_num_frames
 
 SSL_TINY = {
     "hidden_size": 32,
@@ -86,22 +87,24 @@ def test_config_json_roundtrip_and_validation():
         AudioEncoderConfig.from_dict({"kind": "hubert", "colour": 1})
 
 
-def test_num_frames_for_matches_scantalk_rule():
+def test_frame_rules_reference_and_ours():
     assert cnn_output_length(32000) == 99  # the golden vectors' n50
-    assert num_frames_for(32000, 30) == 59
-    assert num_frames_for(32000, 25) == 49
-    assert num_frames_for(32000, 60) == 118
+    assert reference_num_frames(32000, 30) == 59
+    assert reference_num_frames(32000, 25) == 49
+    # ours: the animation lasts as long as the audio
+    assert num_frames(32000, 30) == 60 and num_frames(32000, 25) == 50 and num_frames(32000, 60) == 120
+    assert num_frames(16000 + 250, 30) == 30 and num_frames(16000 + 300, 30) == 31
     assert cnn_output_length(400) == 1 and cnn_output_length(399) == 0
     # the CNN length agrees with what the HuBERT CNN really outputs
     enc = build_audio_encoder(tiny_config("hubert"))
     for n in (400, 401, 719, 720, 16000, 16321):
         assert enc.frame_features(torch.zeros(1, n)).shape[-1] == cnn_output_length(n)
     with pytest.raises(AudioError, match="too short"):
-        num_frames_for(399, 30)
+        num_frames(399, 30)
     with pytest.raises(AudioError):
-        num_frames_for(400, 30)  # one 50 Hz frame is less than one 30 fps frame
+        num_frames(400, 5)  # 25 ms is less than half a 5 fps frame
     with pytest.raises(ConfigError):
-        num_frames_for(32000, 0)
+        num_frames(32000, 0)
 
 
 def test_normalize_waveform_matches_wav2vec2_feature_extractor():
@@ -160,7 +163,7 @@ def test_forward_shapes_any_fps(kind):
     assert isinstance(enc, AudioEncoder)
     x = speechlike(int(16000 * 1.3), batch=2)
     for fps in (25, 30, 60):
-        t = num_frames_for(x.shape[1], fps)
+        t = reference_num_frames(x.shape[1], fps)
         y = enc(x, t)
         assert y.shape == (2, t, enc.output_dim)
         assert y.dtype == torch.float32 and torch.isfinite(y).all()
@@ -212,7 +215,7 @@ def test_a_few_training_steps_reduce_a_tiny_loss(kind):
     params = [p for p in enc.parameters() if p.requires_grad] + list(head.parameters())
     opt = torch.optim.Adam(params, lr=3e-3)
     x = speechlike(16000, batch=2, seed=5)
-    t = num_frames_for(x.shape[1], 30)
+    t = reference_num_frames(x.shape[1], 30)
     target = torch.sin(torch.linspace(0, 6, t))[None, :, None].repeat(2, 1, 3) * torch.tensor([1.0, -0.5, 0.25])
     enc.train()
     losses = []
@@ -431,18 +434,23 @@ def test_hubert_base_state_dict_keys_parity(shared_file):
     assert len(ref) == 211 and ours == ref
 
 
+#: Relative tolerance for float32 library kernels (oneDNN convolutions, SGEMM) against the golden
+#: vectors: their summation order depends on the CPU and thread count (measured up to 1.1e-6).
+KERNEL_RTOL = 1e-5
+
+
 def test_hubert_predict_parity_intermediates(golden_small):
     enc, z = golden_small
     x = torch.from_numpy(z["audio_input"])[None]
     with torch.no_grad():
         cnn = enc.frame_features(x)
-        assert _rel(cnn[0].T.numpy(), z["predict_cnn_features"]) == 0.0
-        t = num_frames_for(x.shape[1], 30)
+        assert _rel(cnn[0].T.numpy(), z["predict_cnn_features"]) < KERNEL_RTOL
+        t = reference_num_frames(x.shape[1], 30)
         assert t == 59
         interp = interpolate_frames(cnn, t)
-        assert _rel(interp[0].T.numpy(), z["predict_cnn_features_interp"]) < 1e-6
+        assert _rel(interp[0].T.numpy(), z["predict_cnn_features_interp"]) < KERNEL_RTOL
         proj = enc.feature_projection(interp.transpose(1, 2))
-        assert _rel(proj[0].numpy(), z["predict_feature_projection_out"]) < 1e-6
+        assert _rel(proj[0].numpy(), z["predict_feature_projection_out"]) < KERNEL_RTOL
         hidden = enc(x, t)
     assert hidden.shape == (1, 59, 64)
     assert _rel(hidden[0].numpy(), z["predict_hubert_last_hidden_state"]) < 1e-5
@@ -453,10 +461,10 @@ def test_hubert_forward_parity_50_frames(golden_small):
     x = torch.from_numpy(z["audio_input"])[None]
     with torch.no_grad():
         cnn = enc.frame_features(x)
-        assert _rel(cnn[0].T.numpy(), z["forward_cnn_features"]) == 0.0
-        assert _rel(interpolate_frames(cnn, 50)[0].T.numpy(), z["forward_cnn_features_interp"]) < 1e-6
+        assert _rel(cnn[0].T.numpy(), z["forward_cnn_features"]) < KERNEL_RTOL
+        assert _rel(interpolate_frames(cnn, 50)[0].T.numpy(), z["forward_cnn_features_interp"]) < KERNEL_RTOL
         proj = enc.feature_projection(interpolate_frames(cnn, 50).transpose(1, 2))
-        assert _rel(proj[0].numpy(), z["forward_feature_projection_out"]) < 1e-6
+        assert _rel(proj[0].numpy(), z["forward_feature_projection_out"]) < KERNEL_RTOL
         hidden = enc(x, 50)
     assert _rel(hidden[0].numpy(), z["forward_hubert_last_hidden_state"]) < 1e-5
 
@@ -464,7 +472,7 @@ def test_hubert_forward_parity_50_frames(golden_small):
 def test_hubert_biwi_25fps_parity(golden_small):
     enc, z = golden_small
     x = torch.from_numpy(z["audio_input"])[None]
-    t = num_frames_for(x.shape[1], 25)
+    t = reference_num_frames(x.shape[1], 25)
     assert t == 49
     hidden = extract_features(enc, x, t)
     assert _rel(hidden[0].numpy(), z["biwi_hubert_last_hidden_state"]) < 1e-5

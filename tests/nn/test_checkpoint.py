@@ -24,6 +24,7 @@ from scantalk.nn.checkpoint import (
 )
 from scantalk.nn.reference_keys import infer_reference_config, ours_to_reference, reference_to_ours
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
+from tests.helpers import reference_num_frames
 from tests.nn._nn_helpers import flame_ops_from_npz, randomize_last_layer, speechlike, sphere_ops, sphere_surface
 
 #: a reference-shaped small HuBERT: standard kernels, head size 64 (so heads = hidden / 64 is right)
@@ -237,10 +238,14 @@ def test_scantalk_small_import_parity(shared_file, tmp_path):
     ops = flame_ops_from_npz(shared_file("parity/operators_FLAME_sample.npz"))
     tmpl = torch.from_numpy(g["template"])
     # the stored audio_input is already normalised; the encoder's own normalisation leaves it unchanged (to 1e-7)
-    pred = m.predict(tmpl, torch.from_numpy(g["audio_input"]), ops, fps=30)
+    wav = torch.from_numpy(g["audio_input"])
+    frames = reference_num_frames(wav.shape[0], 30)  # the published predict's frame rule made the goldens
+    with torch.no_grad():
+        pred = m.eval()(tmpl, wav, ops, frames)
     disp = (pred - tmpl).numpy()
     ref = g["predict_decoder_out_disp"]
     assert np.abs(disp - ref).max() / np.abs(ref).max() < 1e-5
     # the raw excerpt through the encoder's normalisation gives the same motion
-    pred_raw = m.predict(tmpl, torch.from_numpy(g["audio_raw"]), ops, fps=30)
+    with torch.no_grad():
+        pred_raw = m(tmpl, torch.from_numpy(g["audio_raw"]), ops, frames)
     assert np.abs((pred_raw - tmpl).numpy() - ref).max() / np.abs(ref).max() < 1e-4

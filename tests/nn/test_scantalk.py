@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from scantalk.errors import AudioError, ConfigError, MeshError, OperatorError, ScanTalkError
-from scantalk.nn.audio import AudioEncoderConfig, num_frames_for
+from scantalk.frames import num_frames
+from scantalk.nn.audio import AudioEncoderConfig
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 from scantalk.nn.temporal import TEMPORAL_KINDS
+from tests.helpers import reference_num_frames
 from tests.nn._nn_helpers import (
     flame_ops_from_npz,
     randomize_last_layer,
@@ -69,7 +71,7 @@ def test_untrained_model_returns_the_template_exactly(sphere):
     verts, ops = sphere
     m = ScanTalk(tiny_config(audio_kind="mel")).eval()
     out = m.predict(verts, speechlike(16000), ops, fps=30)
-    assert out.shape == (num_frames_for(16000, 30), verts.shape[0], 3)
+    assert out.shape == (num_frames(16000, 30), verts.shape[0], 3)
     assert torch.equal(out, verts[None].expand_as(out))
 
 
@@ -102,9 +104,10 @@ def test_decode_over_frames_equals_a_per_frame_loop(tiny_model, sphere):
 def test_predict_frame_count_follows_fps(tiny_model, sphere):
     verts, ops = sphere
     wav = speechlike(32000)
-    assert tiny_model.predict(verts, wav, ops, fps=30).shape[0] == 59  # int(99 / 50 * 30), as the reference
-    assert tiny_model.predict(verts, wav, ops, fps=25).shape[0] == 49
-    assert tiny_model.predict(verts, wav.numpy(), ops).shape[0] == 59  # numpy, default fps 30
+    # the project's one rule: the animation lasts as long as the audio (2 s)
+    assert tiny_model.predict(verts, wav, ops, fps=30).shape[0] == 60 == num_frames(32000, 30)
+    assert tiny_model.predict(verts, wav, ops, fps=25).shape[0] == 50
+    assert tiny_model.predict(verts, wav.numpy(), ops).shape[0] == 60  # numpy, default fps 30
 
 
 def test_predict_accepts_surface_operators_and_restores_mode(sphere):
@@ -243,11 +246,12 @@ def test_scantalk_small_parity(shared_file):
             assert _rel(m.encode_audio(wav[None], t)[0], g[f"{prefix}_lstm_latent"]) < 1e-5, prefix
         assert _rel(m.encode_mesh(tmpl, ops), g["geometry_descriptor"]) < 1e-5
         fwd = m(tmpl, wav, ops, 50)
-    pred = m.predict(tmpl, wav, ops, fps=30)
+        # the golden "predict" used the published frame rule int(n50 / 50 * fps) = 59 for 2 s at 30 fps
+        pred = m(tmpl, wav, ops, reference_num_frames(wav.shape[0], 30))
     assert pred.shape == (59, 5023, 3)
     assert _rel(pred - tmpl, g["predict_decoder_out_disp"]) < 1e-5
     assert _rel(fwd - tmpl, g["forward_decoder_out_disp"]) < 1e-5
-    assert num_frames_for(wav.shape[0], 25) == 49  # the 25 fps (BIWI) length, checked on the audio path above
+    assert reference_num_frames(wav.shape[0], 25) == 49  # the 25 fps (BIWI) length, checked on the audio path above
 
 
 @pytest.mark.shared

@@ -13,6 +13,7 @@ import logging
 import sys
 from collections.abc import Sequence
 
+from scantalk._version import __version__
 from scantalk.errors import ScanTalkError
 
 #: sub-command name -> module under scantalk.cli
@@ -30,7 +31,6 @@ COMMANDS: dict[str, str] = {
 
 def build_parser() -> argparse.ArgumentParser:
     """The top-level parser with every registered sub-command."""
-    from scantalk import __version__
 
     parser = argparse.ArgumentParser(
         prog="scantalk",
@@ -46,10 +46,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+#: Options whose values are signed axes ("-y"), which argparse would otherwise take for an option.
+AXIS_OPTIONS = ("--up", "--forward")
+_AXES = {f"{sign}{axis}" for sign in "+-" for axis in "xyz"}
+
+
+def join_axis_values(argv: Sequence[str]) -> list[str]:
+    """``--forward -y`` -> ``--forward=-y`` so that the documented spelling parses."""
+    out: list[str] = []
+    i = 0
+    while i < len(argv):
+        token = argv[i]
+        if token in AXIS_OPTIONS and i + 1 < len(argv) and argv[i + 1].lower() in _AXES:
+            out.append(f"{token}={argv[i + 1]}")
+            i += 2
+            continue
+        out.append(token)
+        i += 1
+    return out
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `scantalk` console script; returns the process exit code."""
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(join_axis_values(sys.argv[1:] if argv is None else list(argv)))
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",

@@ -47,7 +47,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
-    v.add_argument("--resolution", type=int, default=None, help="video size in pixels per view (default 512)")
+    v.add_argument("--size", type=int, nargs="+", default=None, metavar="PX",
+                   help="video view size: one value (square) or WIDTH HEIGHT (default 512)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
@@ -75,7 +76,7 @@ def _check_output(path: Path, overwrite: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.animate import animate
+    from scantalk.pipeline import animate
 
     if args.audio is None and args.text is None:
         raise ConfigError("give an AUDIO file or --text \"...\"")
@@ -119,8 +120,8 @@ def run(args: argparse.Namespace) -> int:
     options = {}
     if args.side_view:
         options["side_view"] = True
-    if args.resolution:
-        options["size"] = args.resolution
+    if args.size:
+        options["size"] = tuple(args.size) if len(args.size) == 2 else (args.size[0], args.size[0])
     result = anim.save(args.output, format=args.format, overwrite=args.overwrite, **options)
     out = result.path
     summary = {"file": str(out), "format": result.format, "notes": list(result.notes), **anim.report}

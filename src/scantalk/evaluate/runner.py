@@ -64,11 +64,9 @@ def model_predictor(checkpoint: str | Path, device: str = "cpu") -> Predictor:
     The model sees the sequence's neutral mesh (metres, VOCA frame) and 16 kHz audio and predicts at the
     sequence's fps; the prediction is ``template + displacement``.
     """
-    try:
-        from scantalk.animate import predict_displacements
-        from scantalk.nn.checkpoint import load_model
-    except ImportError as exc:  # pragma: no cover - depends on the installed layers
-        raise DataError(f"--model needs scantalk.nn.checkpoint and scantalk.animate ({exc})") from exc
+    from scantalk.nn.checkpoint import load_model
+    from scantalk.nn.inference import predict_displacements
+
     model = load_model(checkpoint)
     try:
         model = model.to(device).eval()

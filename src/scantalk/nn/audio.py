@@ -47,6 +47,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from scantalk.constants import MIN_SAMPLES, SAMPLE_RATE
 from scantalk.errors import AudioError, ConfigError
 
 __all__ = [
@@ -64,7 +65,6 @@ __all__ = [
     "MelConvEncoder",
     "build_audio_encoder",
     "extract_features",
-    "num_frames_for",
     "cnn_output_length",
     "interpolate_frames",
     "normalize_waveform",
@@ -74,12 +74,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-SAMPLE_RATE = 16000
 #: HuBERT's CNN (kernels 10,3,3,3,3,2,2; strides 5,2,2,2,2,2,2): receptive field 400 samples, hop 320.
 HUBERT_CONV_KERNELS = (10, 3, 3, 3, 3, 2, 2)
 HUBERT_CONV_STRIDES = (5, 2, 2, 2, 2, 2, 2)
-#: Fewest samples that give one frame (25 ms at 16 kHz): the CNN receptive field and the STFT size.
-MIN_SAMPLES = 400
 NORM_EPS = 1e-7
 
 KINDS = ("hubert", "wav2vec2", "wavlm", "whisper", "mel")
@@ -216,25 +213,6 @@ def cnn_output_length(
             return 0
         length = (length - k) // s + 1
     return length
-
-
-def num_frames_for(num_samples: int, fps: float) -> int:
-    """Mesh frames for ``num_samples`` of 16 kHz audio at ``fps``: ``int(n50 / 50 * fps)`` (ScanTalk's predict).
-
-    Raises:
-        AudioError: the audio is shorter than one frame.
-        ConfigError: fps is not a positive number.
-    """
-    if not isinstance(fps, (int, float)) or not math.isfinite(fps) or fps <= 0:
-        raise ConfigError(f"fps must be a positive number, got {fps!r}")
-    n50 = cnn_output_length(num_samples)
-    frames = int((n50 / 50.0) * fps)
-    if frames < 1:
-        raise AudioError(
-            f"audio of {num_samples} samples ({num_samples / SAMPLE_RATE * 1000:.1f} ms at 16 kHz) is too short "
-            f"for one frame at {fps} fps (needs at least {MIN_SAMPLES} samples and n50/50*fps >= 1)"
-        )
-    return frames
 
 
 def normalize_waveform(x: np.ndarray | torch.Tensor) -> np.ndarray | torch.Tensor:
@@ -394,7 +372,7 @@ class AudioEncoder(nn.Module):
 
         Args:
             waveform: (B, N) float32 mono at 16 kHz, raw amplitude in [-1, 1], N >= 400.
-            num_frames: T, the number of mesh frames (e.g. :func:`num_frames_for` or the number of
+            num_frames: T, the number of mesh frames (e.g. :func:`scantalk.frames.num_frames` or the number of
                 ground-truth frames).
 
         Returns:

@@ -27,6 +27,7 @@ from typing import Any
 
 import torch
 
+from scantalk._version import __version__
 from scantalk.atomic import atomic_path, atomic_write_bytes
 from scantalk.errors import CheckpointError, ConfigError
 from scantalk.nn.reference_keys import (
@@ -138,7 +139,6 @@ def save_checkpoint(model: ScanTalk, directory: str | os.PathLike[str], card: st
     _atomic_save_safetensors(out / WEIGHTS_NAME, state, meta)
     text = card if card is not None else _default_card(cfg, n_params, None)
     atomic_write_bytes(out / CARD_NAME, text.encode("utf-8"), fsync=True)
-    from scantalk import __version__
 
     doc: dict[str, Any] = {
         "format": CHECKPOINT_FORMAT,

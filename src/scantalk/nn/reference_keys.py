@@ -176,4 +176,7 @@ def infer_reference_config(state_dict: Mapping[str, torch.Tensor], *, num_attent
     return ScanTalkConfig(
         in_channels=int(c_in), out_channels=int(c_out), latent=int(latent), width=int(width), n_block=n_block,
         mlp_hidden=mlp_hidden, audio=AudioEncoderConfig(**audio_kw), temporal=temporal, temporal_layers=layers,
+        # The published checkpoints were trained on the reference's cotangent operators in metres:
+        # "auto" would pick the robust Laplacian on defective meshes and change their output.
+        operator_method="cotan", eps_mode="reference",
     )

@@ -30,7 +30,8 @@ import torch
 from torch import nn
 
 from scantalk.errors import AudioError, ConfigError, MeshError, OperatorError
-from scantalk.nn.audio import AudioEncoderConfig, build_audio_encoder, num_frames_for
+from scantalk.nn.audio import AudioEncoderConfig, build_audio_encoder
+from scantalk.frames import num_frames
 from scantalk.nn.diffusion_net import DiffusionNet, TorchOperators
 from scantalk.nn.temporal import TEMPORAL_KINDS, build_temporal
 
@@ -308,18 +309,18 @@ class ScanTalk(nn.Module):
         return tmpl[None] + self.decode(geometry, latent, ops)
 
     def predict(self, template: torch.Tensor, waveform: torch.Tensor, ops: Any, fps: float | None = None) -> torch.Tensor:
-        """Inference: (T, V, 3) with T = ``num_frames_for(N, fps)`` (ScanTalk's rule int(n50 / 50 * fps)).
+        """Inference: (T, V, 3) with T = :func:`scantalk.frames.num_frames` (N, fps) = round(N / 16 kHz * fps).
 
         Runs in eval mode without autograd (the module's mode is restored afterwards).
         """
         fps = self.config.fps if fps is None else fps
         wav = self._waveform(waveform)
-        num_frames = num_frames_for(int(wav.shape[0]), fps)
+        frames = num_frames(int(wav.shape[0]), fps)
         was_training = self.training
         self.eval()
         try:
             with torch.no_grad():
-                return self.forward(template, wav, ops, num_frames)
+                return self.forward(template, wav, ops, frames)
         finally:
             self.train(was_training)
 

@@ -24,6 +24,7 @@ import numpy as np
 
 from scantalk.data.synthetic.phonemes import VISEMES, to_visemes
 from scantalk.errors import ConfigError
+from scantalk.frames import frames_for_duration
 
 #: parameter names, in the column order of every track array
 PARAMS: tuple[str, ...] = ("jaw_open", "lip_close", "lip_round", "lip_spread", "lower_lip_tuck")
@@ -193,5 +194,5 @@ def phones_to_tracks(phones: list[tuple[str, float, float]], num_frames: int, fp
 
 
 def num_frames_for_duration(duration: float, fps: float) -> int:
-    """T = floor(duration * fps): the frames whose time k / fps lies inside the audio."""
-    return max(int(np.floor(duration * fps + 1e-9)), 1)
+    """T = round(duration * fps): the project's one frame-count rule (:mod:`scantalk.frames`)."""
+    return frames_for_duration(duration, fps)

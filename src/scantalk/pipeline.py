@@ -14,91 +14,21 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from scantalk.errors import AudioError, ConfigError, MeshError
+from scantalk.animation import Animation
+from scantalk.constants import SAMPLE_RATE
+from scantalk.errors import ConfigError, MeshError
+from scantalk.nn.inference import predict_displacements
 
 log = logging.getLogger(__name__)
 
-SAMPLE_RATE = 16_000
 #: The default guard against meshes that would take very long on a CPU.
 DEFAULT_MAX_VERTICES = 250_000
-#: The audio encoders' receptive field: 25 ms at 16 kHz.
-MIN_SAMPLES = 400
-
-
-@dataclass
-class Animation:
-    """A speech-driven animation of one mesh.
-
-    Attributes:
-        vertices: (T, V, 3) float32, in the input mesh's own frame, units and vertex order.
-        faces: (F, 3) int64 faces of the input mesh (None for a point cloud).
-        fps: frames per second.
-        audio: (N,) float32 mono waveform at ``sample_rate`` (for video muxing), or None.
-        audio_path: the audio file the animation was driven by, if any.
-        sample_rate: audio sample rate in Hz.
-        report: what the pipeline decided and measured (JSON-serialisable).
-    """
-
-    vertices: np.ndarray
-    faces: np.ndarray | None
-    fps: float
-    audio: np.ndarray | None = None
-    audio_path: str | None = None
-    sample_rate: int = SAMPLE_RATE
-    report: dict[str, Any] = field(default_factory=dict)
-
-    @property
-    def num_frames(self) -> int:
-        return int(self.vertices.shape[0])
-
-    @property
-    def duration_s(self) -> float:
-        return self.num_frames / float(self.fps)
-
-    def save(self, path: str | Path, *, format: str | None = None, overwrite: bool = False, **options: Any) -> Any:
-        """Write the animation; the format comes from the extension or ``format``.
-
-        Returns the exporter's :class:`~scantalk.export.ExportResult` (``.path``, ``.files``, ``.notes``).
-        """
-        from scantalk.export import detect_format, write_animation
-
-        fmt = detect_format(path, format).name
-        for key, value in self._format_defaults(fmt).items():
-            options.setdefault(key, value)
-        audio = (self.audio, self.sample_rate) if self.audio is not None else None
-        return write_animation(
-            path,
-            self.vertices,
-            self.faces,
-            self.fps,
-            audio_path=self.audio_path,
-            audio=audio,
-            format=format,
-            overwrite=overwrite,
-            **options,
-        )
-
-
-    def _format_defaults(self, fmt: str) -> dict[str, Any]:
-        """Options that follow from the user's frame: units for USD, view axes for video."""
-        transform = self.report.get("alignment", {}).get("transform")
-        if transform is None:
-            return {}
-        scale = float(transform["scale"])
-        rotation = np.asarray(transform["rotation"], dtype=np.float64)
-        if fmt == "usd":
-            return {"meters_per_unit": scale}
-        if fmt == "mp4":
-            # The model frame looks +z with y up; express those axes in the user's frame.
-            return {"forward": tuple(rotation.T @ [0.0, 0.0, 1.0]), "up": tuple(rotation.T @ [0.0, 1.0, 0.0])}
-        return {}
 
 
 def estimate_cost(num_vertices: int, num_frames: int, threads: int = 2) -> dict[str, float]:
@@ -131,113 +61,10 @@ def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.
     if audio is None:
         raise ConfigError("no audio: give an audio file or text to synthesise")
     if isinstance(audio, (str, Path)):
-        return load_audio(audio, SAMPLE_RATE), str(audio)
+        return load_audio(audio, SAMPLE_RATE), str(Path(audio).resolve())
     if isinstance(audio, tuple) and len(audio) == 2:
         return load_audio_array(np.asarray(audio[0]), int(audio[1])), None
     return load_audio_array(np.asarray(audio), SAMPLE_RATE), None
-
-
-def _window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float) -> list[tuple[int, int]]:
-    """Frame ranges [a, b) of overlapping windows that cover [0, total_frames)."""
-    win = max(int(round(window_s * fps)), 8)
-    ovl = min(max(int(round(overlap_s * fps)), 0), win // 2)
-    if total_frames <= win:
-        return [(0, total_frames)]
-    plan = []
-    a = 0
-    while True:
-        b = min(a + win, total_frames)
-        plan.append((a, b))
-        if b == total_frames:
-            break
-        a = b - ovl
-    # Avoid a last window too short for the audio encoder: merge it into the previous one.
-    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < max(ovl + 4, win // 4):
-        plan[-2] = (plan[-2][0], total_frames)
-        plan.pop()
-    return plan
-
-
-def _blend_weights(n: int, ramp_in: int, ramp_out: int) -> np.ndarray:
-    """Per-frame weights: linear ramps over the overlaps so neighbouring windows sum to 1."""
-    w = np.ones(n, dtype=np.float32)
-    if ramp_in > 0:
-        w[:ramp_in] = (np.arange(ramp_in, dtype=np.float32) + 1.0) / (ramp_in + 1.0)
-    if ramp_out > 0:
-        w[n - ramp_out :] = np.minimum(
-            w[n - ramp_out :], 1.0 - (np.arange(ramp_out, dtype=np.float32) + 1.0) / (ramp_out + 1.0)
-        )
-    return w
-
-
-def predict_displacements(
-    model: Any,
-    template: np.ndarray,
-    faces: np.ndarray,
-    waveform: np.ndarray,
-    fps: float,
-    *,
-    device: str = "cpu",
-    window_s: float = 20.0,
-    overlap_s: float = 1.0,
-    progress: Callable[[int, int], None] | None = None,
-) -> tuple[np.ndarray, dict[str, float]]:
-    """Model-frame displacements (T, V, 3) float32 for a (V, 3) template in metres.
-
-    Long audio is processed in overlapping windows (``window_s`` seconds, ``overlap_s``
-    overlap) whose displacements are cross-faded linearly, so memory is bounded by the
-    window, not the file. T = round(seconds * fps): the animation lasts as long as the audio.
-    """
-    from scantalk.geometry.cache import get_operators
-    from scantalk.nn.diffusion_net import TorchOperators
-
-    timings: dict[str, float] = {}
-    t0 = time.perf_counter()
-    cfg = model.config
-    ops = get_operators(template, faces, k_eig=cfg.k_eig, eps_mode=cfg.eps_mode)
-    timings["operators_s"] = time.perf_counter() - t0
-    tops = TorchOperators.from_surface(ops, device=device)
-
-    # One frame per 1/fps of audio, so the animation lasts exactly as long as the speech
-    # (ScanTalk's predict uses int(n50 / 50 * fps), which drops up to a frame and a CNN hop).
-    total = int(round(waveform.shape[0] / SAMPLE_RATE * fps))
-    if total < 1 or waveform.shape[0] < MIN_SAMPLES:
-        raise AudioError(
-            f"the audio is too short ({waveform.shape[0] / SAMPLE_RATE * 1000:.0f} ms) for one frame at {fps:g} fps"
-        )
-    plan = _window_plan(total, fps, window_s, overlap_s)
-    out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
-    weight = np.zeros(total, dtype=np.float32)
-    t1 = time.perf_counter()
-    tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
-    with torch.inference_mode():
-        geometry = model.encode_mesh(tmpl, tops)
-        timings["mesh_encoder_s"] = time.perf_counter() - t1
-        audio_s = decode_s = 0.0
-        for i, (a, b) in enumerate(plan):
-            s0 = int(round(a / fps * SAMPLE_RATE))
-            s1 = min(int(round(b / fps * SAMPLE_RATE)), waveform.shape[0])
-            chunk = waveform[s0:s1]
-            ta = time.perf_counter()
-            wav = torch.as_tensor(chunk, dtype=torch.float32, device=device)[None]
-            latent = model.encode_audio(wav, b - a)[0]
-            tb = time.perf_counter()
-            disp = model.decode(geometry, latent, tops).float().cpu().numpy()
-            tc = time.perf_counter()
-            audio_s += tb - ta
-            decode_s += tc - tb
-            ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
-            ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
-            w = _blend_weights(b - a, ramp_in, ramp_out)
-            out[a:b] += disp * w[:, None, None]
-            weight[a:b] += w
-            if progress is not None:
-                progress(i + 1, len(plan))
-    out /= weight[:, None, None]
-    timings["audio_encoder_s"] = audio_s
-    timings["decoder_s"] = decode_s
-    timings["windows"] = float(len(plan))
-    return out, timings
 
 
 def animate(

@@ -1,0 +1,142 @@
+"""The one inference path: a model's operators, the frame-count rule and windowed prediction.
+
+Used by the pipeline (``scantalk.animate``), the evaluation runner, the trainer's validation
+and :meth:`ScanTalk.predict`, so that every caller computes the same operators (the model
+config's ``k_eig``, ``operator_method`` and ``eps_mode``) and the same number of frames.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from scantalk.constants import SAMPLE_RATE
+from scantalk.frames import num_frames
+from scantalk.geometry.cache import get_operators
+from scantalk.geometry.operators import SurfaceOperators
+from scantalk.nn.diffusion_net import TorchOperators
+
+__all__ = [
+    "blend_weights",
+    "model_operators",
+    "num_frames",
+    "predict_displacements",
+    "window_plan",
+]
+
+
+def model_operators(model: Any, vertices: np.ndarray, faces: np.ndarray | None) -> SurfaceOperators:
+    """The surface operators a model was trained with, for a (V, 3) mesh in the model frame (metres).
+
+    Uses the model config's ``k_eig``, ``operator_method`` and ``eps_mode`` through the operator cache.
+    """
+    cfg = model.config
+    return get_operators(vertices, faces, k_eig=cfg.k_eig, method=cfg.operator_method, eps_mode=cfg.eps_mode)
+
+
+def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float) -> list[tuple[int, int]]:
+    """Frame ranges [a, b) of overlapping windows (``window_s`` long, ``overlap_s`` shared, in seconds)
+    that cover [0, total_frames)."""
+    win = max(int(round(window_s * fps)), 8)
+    ovl = min(max(int(round(overlap_s * fps)), 0), win // 2)
+    if total_frames <= win:
+        return [(0, total_frames)]
+    plan = []
+    a = 0
+    while True:
+        b = min(a + win, total_frames)
+        plan.append((a, b))
+        if b == total_frames:
+            break
+        a = b - ovl
+    # Avoid a last window too short for the audio encoder: merge it into the previous one.
+    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < max(ovl + 4, win // 4):
+        plan[-2] = (plan[-2][0], total_frames)
+        plan.pop()
+    return plan
+
+
+def blend_weights(n: int, ramp_in: int, ramp_out: int) -> np.ndarray:
+    """(n,) float32 per-frame weights: linear ramps over the overlaps so that neighbouring windows sum to 1."""
+    w = np.ones(n, dtype=np.float32)
+    if ramp_in > 0:
+        w[:ramp_in] = (np.arange(ramp_in, dtype=np.float32) + 1.0) / (ramp_in + 1.0)
+    if ramp_out > 0:
+        w[n - ramp_out :] = np.minimum(
+            w[n - ramp_out :], 1.0 - (np.arange(ramp_out, dtype=np.float32) + 1.0) / (ramp_out + 1.0)
+        )
+    return w
+
+
+def predict_displacements(
+    model: Any,
+    template: np.ndarray,
+    faces: np.ndarray | None,
+    waveform: np.ndarray,
+    fps: float,
+    *,
+    operators: SurfaceOperators | None = None,
+    device: str = "cpu",
+    window_s: float = 20.0,
+    overlap_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, dict[str, float]]:
+    """Model-frame displacements (T, V, 3) float32 for a (V, 3) template in metres.
+
+    Args:
+        model: a :class:`~scantalk.nn.scantalk.ScanTalk` in eval mode.
+        template: (V, 3) neutral mesh in the model frame (metres).
+        faces: (F, 3) triangles of the template.
+        waveform: (N,) float32 mono speech at 16 kHz.
+        fps: output frame rate; T = :func:`num_frames` (N, fps).
+        operators: precomputed :func:`model_operators` of the template (computed when None).
+        window_s, overlap_s: long audio runs in windows of ``window_s`` seconds whose
+            ``overlap_s`` overlaps are cross-faded linearly, so memory is bounded by the window.
+        progress: called as ``progress(done, total)`` after each window.
+
+    Returns:
+        the displacements and timings in seconds (``operators_s``, ``mesh_encoder_s``,
+        ``audio_encoder_s``, ``decoder_s``) plus ``windows``.
+    """
+    timings: dict[str, float] = {}
+    total = num_frames(waveform.shape[0], fps)
+    t0 = time.perf_counter()
+    ops = operators if operators is not None else model_operators(model, template, faces)
+    timings["operators_s"] = time.perf_counter() - t0
+    tops = TorchOperators.from_surface(ops, device=device)
+    plan = window_plan(total, fps, window_s, overlap_s)
+    out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
+    weight = np.zeros(total, dtype=np.float32)
+    t1 = time.perf_counter()
+    tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
+    with torch.inference_mode():
+        geometry = model.encode_mesh(tmpl, tops)
+        timings["mesh_encoder_s"] = time.perf_counter() - t1
+        audio_s = decode_s = 0.0
+        for i, (a, b) in enumerate(plan):
+            s0 = int(round(a / fps * SAMPLE_RATE))
+            s1 = min(int(round(b / fps * SAMPLE_RATE)), waveform.shape[0])
+            ta = time.perf_counter()
+            wav = torch.as_tensor(waveform[s0:s1], dtype=torch.float32, device=device)[None]
+            latent = model.encode_audio(wav, b - a)[0]
+            tb = time.perf_counter()
+            disp = model.decode(geometry, latent, tops).float().cpu().numpy()
+            tc = time.perf_counter()
+            audio_s += tb - ta
+            decode_s += tc - tb
+            ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
+            ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
+            w = blend_weights(b - a, ramp_in, ramp_out)
+            out[a:b] += disp * w[:, None, None]
+            weight[a:b] += w
+            if progress is not None:
+                progress(i + 1, len(plan))
+    out /= weight[:, None, None]
+    timings["audio_encoder_s"] = audio_s
+    timings["decoder_s"] = decode_s
+    timings["windows"] = float(len(plan))
+    return out, timings
