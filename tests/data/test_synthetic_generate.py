@@ -103,7 +103,7 @@ def test_real_audio_alignments_drive_the_rig(tmp_path, shared_file):
     root = tmp_path / "real"
     summary = write_dataset(_cfg(root, sequences=0, real_audio=folder, real_audio_identities=1))
     names = summary["splits"]["real_audio"]
-    assert len(names) == 3
+    assert len(names) == len(list((folder / "alignments").glob("*.tsv")))  # one per aligned clip
     meta = json.loads((root / "sequences" / names[0] / "meta.json").read_text())
     assert meta["phoneme_alphabet"] == "arpabet"
     v = np.load(root / "sequences" / names[0] / "vertices.npy")

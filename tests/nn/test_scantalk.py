@@ -141,7 +141,7 @@ def test_bad_input_raises_specific_errors(tiny_model, sphere):
     with pytest.raises(AudioError, match="short"):
         tiny_model.predict(verts, wav[:200], ops)
     with pytest.raises(AudioError, match="short"):
-        tiny_model.predict(verts, wav[:500], ops, fps=30)  # one 50 Hz frame, int(1/50*30) = 0 frames
+        tiny_model.predict(verts, wav[:500], ops, fps=10)  # 31 ms is under half a 10 fps frame
     with pytest.raises(AudioError, match="NaN"):
         w = wav.clone()
         w[100] = float("nan")
