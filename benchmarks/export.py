@@ -66,6 +66,7 @@ def main() -> int:
 
     import soundfile as sf
 
+    from scantalk.animation import Animation
     from scantalk.export import write_animation
 
     v0, f, name = load_mesh(args.mesh)
@@ -86,7 +87,8 @@ def main() -> int:
         for label, fname, opts in cases:
             vv = verts[: args.video_frames] if label.startswith("mp4") else verts
             t0 = time.perf_counter()
-            res = write_animation(out / fname, vv, f, 30, audio_path=wav, **opts)
+            # unchecked record: the write (timed) includes the one validation pass, as a user's call would
+            res = write_animation(out / fname, Animation(vv, f, 30.0, audio_path=str(wav)), **opts)
             dt = time.perf_counter() - t0
             row = {"format": label, "seconds": round(dt, 3), "bytes": res.size_bytes,
                    "files": len(res.files), "frames": int(vv.shape[0])}

@@ -1,13 +1,17 @@
 """Atomic file writes: write to a temporary file beside the destination, then ``os.replace``.
 
 Readers only ever see a complete file (or the previous one); a failed or interrupted write
-leaves no partial file behind. Used by every layer (stdlib only, so ``geometry`` may use it).
+leaves no partial file behind; :func:`atomic_dir` does the same for a whole folder. Used by every
+layer (stdlib and numpy only, so ``geometry`` may use it).
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
+import shutil
 import tempfile
+import uuid
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -15,11 +19,15 @@ from pathlib import Path
 import numpy as np
 
 
-def _default_mode() -> int:
-    """The permission bits an ordinary ``open()`` would give (0o666 minus the umask)."""
+def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
-    return 0o666 & ~mask
+    return mask
+
+
+def _default_mode() -> int:
+    """The permission bits an ordinary ``open()`` would give (0o666 minus the umask)."""
+    return 0o666 & ~_umask()
 
 
 @contextmanager
@@ -44,6 +52,41 @@ def atomic_path(path: str | os.PathLike[str], *, suffix: str = ".tmp", fsync: bo
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
+
+
+@contextmanager
+def atomic_dir(path: str | os.PathLike[str], *, old: str | os.PathLike[str] | None = None) -> Iterator[Path]:
+    """Yield a new temporary folder beside ``path``; on success it replaces ``path``, on error it is removed.
+
+    A previous ``path`` is renamed to ``old`` (default: a hidden unique name) just before the new
+    folder is moved in, and deleted afterwards; if that second rename fails it is put back. Readers
+    that may run during a crash between the two renames can fall back to a fixed ``old`` name.
+
+    Args:
+        path: the destination folder (its parent must exist).
+        old: where the previous folder waits during the swap; an existing folder there is removed.
+    """
+    dest = Path(path)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent))
+    aside: Path | None = None
+    try:
+        yield tmp
+        os.chmod(tmp, 0o777 & ~_umask())
+        if dest.exists():
+            aside = Path(old) if old is not None else dest.parent / f".{dest.name}.{uuid.uuid4().hex[:10]}.old"
+            if aside.exists():
+                shutil.rmtree(aside)
+            os.replace(dest, aside)
+        os.replace(tmp, dest)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
+        if aside is not None:
+            if dest.exists():
+                shutil.rmtree(aside, ignore_errors=True)
+            else:  # the rename into place failed: put the previous folder back
+                with contextlib.suppress(OSError):
+                    os.replace(aside, dest)
 
 
 def atomic_write_bytes(path: str | os.PathLike[str], data: bytes, *, fsync: bool = False) -> Path:

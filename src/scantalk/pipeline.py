@@ -188,17 +188,11 @@ def animate(
     if fixed is not None:
         disp_user = fixed.lift(disp_user)
     vertices = user_mesh.vertices.astype(np.float32)[None] + disp_user
-    if not np.isfinite(vertices).all():
-        raise MeshError(f"{user_mesh.name}: the model produced non-finite vertices; please report this")
     timings["total_s"] = time.perf_counter() - t_start
     report["timings"] = timings
     report["output"] = {"frames": int(vertices.shape[0]), "fps": fps, "vertices": int(vertices.shape[1])}
-    return Animation(
-        vertices=vertices,
-        faces=user_mesh.faces,
-        fps=float(fps),
-        audio=waveform,
-        audio_path=audio_path,
-        sample_rate=SAMPLE_RATE,
-        report=report,
+    # The one check of the result (finite, faces in range); exporters do not scan it again.
+    return Animation.checked(
+        vertices, user_mesh.faces, fps, audio=waveform, audio_path=audio_path, sample_rate=SAMPLE_RATE,
+        report=report, name=f"{user_mesh.name} (animated)", error=MeshError,
     )

@@ -12,6 +12,7 @@ from scantalk.cli import export_cmd
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.pointcache import read_mdd
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 
@@ -23,7 +24,7 @@ def parse(argv):
 
 def test_npz_to_mdd_and_glb(tmp_path, capsys):
     v, f = talking_sphere(6)
-    write_animation(tmp_path / "a.npz", v, f, 30)
+    write_animation(tmp_path / "a.npz", make_animation(v, f, 30))
     assert export_cmd.run(parse(["export", str(tmp_path / "a.npz"), "-o",
                                  str(tmp_path / "a.mdd"), "--fps", "25"])) == 0
     cache = read_mdd(tmp_path / "a.mdd")
@@ -38,7 +39,7 @@ def test_npz_to_mdd_and_glb(tmp_path, capsys):
 
 def test_existing_output_is_refused(tmp_path):
     v, f = talking_sphere(2)
-    write_animation(tmp_path / "a.npz", v, f, 30)
+    write_animation(tmp_path / "a.npz", make_animation(v, f, 30))
     (tmp_path / "b.pc2").write_bytes(b"x")
     with pytest.raises(ExportError, match="--overwrite"):
         export_cmd.run(parse(["export", str(tmp_path / "a.npz"), "-o", str(tmp_path / "b.pc2")]))

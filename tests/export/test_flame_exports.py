@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from scantalk.export import write_animation
+from tests.support.animations import make_animation
 from tests.export.test_gltf import decode_animation
 
 pytestmark = pytest.mark.shared
@@ -31,7 +32,7 @@ def flame_animation(request):
 
 def test_flame_glb_within_a_tenth_of_a_millimetre(tmp_path, flame_animation):
     v, f = flame_animation
-    res = write_animation(tmp_path / "flame.glb", v, f, 30, max_error=1e-4)
+    res = write_animation(tmp_path / "flame.glb", make_animation(v, f, 30), max_error=1e-4)
     back, faces, _, _ = decode_animation(tmp_path / "flame.glb")
     np.testing.assert_array_equal(faces, f)
     assert np.linalg.norm(back - v, axis=-1).max() <= 1e-4
@@ -40,7 +41,7 @@ def test_flame_glb_within_a_tenth_of_a_millimetre(tmp_path, flame_animation):
 
 def test_flame_video_mouth_moves(tmp_path, flame_animation):
     v, f = flame_animation
-    res = write_animation(tmp_path / "flame.mp4", v, f, 30, size=160, side_view=True)
+    res = write_animation(tmp_path / "flame.mp4", make_animation(v, f, 30), size=160, side_view=True)
     with av.open(str(tmp_path / "flame.mp4")) as c:
         frames = [fr.to_ndarray(format="rgb24") for fr in c.decode(video=0)]
     assert len(frames) == 40 and frames[0].shape == (160, 320, 3)

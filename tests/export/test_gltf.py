@@ -12,6 +12,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.gltf import pca_basis
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 _DTYPES = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
@@ -72,7 +73,7 @@ def test_morph_animation_round_trip(tmp_path, ext):
     v, f = talking_sphere(30, rank=4)
     wav = tmp_path / "speech.wav"
     wav.write_bytes(b"RIFF")
-    res = write_animation(tmp_path / f"anim{ext}", v, f, 25, audio_path=wav, max_error=1e-5)
+    res = write_animation(tmp_path / f"anim{ext}", make_animation(v, f, 25, audio_path=wav), max_error=1e-5)
     back, faces, times, gltf = decode_animation(tmp_path / f"anim{ext}")
     np.testing.assert_array_equal(faces, f)
     np.testing.assert_allclose(times, np.arange(30) / 25, atol=1e-6)
@@ -99,7 +100,7 @@ def test_morph_animation_round_trip(tmp_path, ext):
 
 def test_glb_is_valid_binary_container(tmp_path):
     v, f = talking_sphere(8)
-    write_animation(tmp_path / "a.glb", v, f, 30)
+    write_animation(tmp_path / "a.glb", make_animation(v, f, 30))
     data = (tmp_path / "a.glb").read_bytes()
     assert data[:4] == b"glTF" and int.from_bytes(data[4:8], "little") == 2
     assert int.from_bytes(data[8:12], "little") == len(data)
@@ -126,7 +127,7 @@ def test_target_cap_is_reported(tmp_path):
     rng = np.random.default_rng(2)
     v, f = talking_sphere(20)
     noisy = v + rng.normal(scale=1e-3, size=v.shape).astype(np.float32)
-    res = write_animation(tmp_path / "a.glb", noisy, f, 30, max_error=1e-6, max_targets=3)
+    res = write_animation(tmp_path / "a.glb", make_animation(noisy, f, 30), max_error=1e-6, max_targets=3)
     assert res.info["targets"] == 3 and res.info["max_error"] > 1e-6
     assert any("max_targets" in n for n in res.notes)
     back, *_ = decode_animation(tmp_path / "a.glb")
@@ -136,7 +137,7 @@ def test_target_cap_is_reported(tmp_path):
 
 def test_default_bound_is_about_a_tenth_of_a_millimetre_on_a_head(tmp_path):
     v, f = talking_sphere(10, radius=0.15)  # a 0.3 m object, like a FLAME head
-    res = write_animation(tmp_path / "a.gltf", v, f, 30)
+    res = write_animation(tmp_path / "a.gltf", make_animation(v, f, 30))
     assert 0.5e-4 < res.info["error_bound"] < 2e-4
     back, *_ = decode_animation(tmp_path / "a.gltf")
     assert np.linalg.norm(back - v, axis=-1).max() <= res.info["error_bound"]
@@ -144,7 +145,7 @@ def test_default_bound_is_about_a_tenth_of_a_millimetre_on_a_head(tmp_path):
 
 def test_static_and_single_frame(tmp_path):
     v, f = talking_sphere(1)
-    res = write_animation(tmp_path / "one.glb", v, f, 30)
+    res = write_animation(tmp_path / "one.glb", make_animation(v, f, 30))
     back, faces, _, gltf = decode_animation(tmp_path / "one.glb")
     assert res.info["targets"] == 0 and not gltf.animations
     np.testing.assert_allclose(back[0], v[0], atol=1e-7)
@@ -155,7 +156,7 @@ def test_waveform_audio_is_written_next_to_the_file(tmp_path):
 
     v, f = talking_sphere(4)
     wave = (0.1 * np.sin(np.arange(1600) / 5)).astype(np.float32)
-    res = write_animation(tmp_path / "a.glb", v, f, 30, audio=(wave, 16000))
+    res = write_animation(tmp_path / "a.glb", make_animation(v, f, 30, audio=(wave, 16000)))
     assert tmp_path / "a.wav" in res.files
     back, sr = sf.read(tmp_path / "a.wav", dtype="float32")
     assert sr == 16000 and np.abs(back - wave).max() < 1e-4
@@ -165,7 +166,7 @@ def test_waveform_audio_is_written_next_to_the_file(tmp_path):
 
 def test_point_cloud_gltf(tmp_path):
     v, _ = talking_sphere(5)
-    write_animation(tmp_path / "p.glb", v, None, 30)
+    write_animation(tmp_path / "p.glb", make_animation(v, None, 30))
     gltf = pygltflib.GLTF2().load(str(tmp_path / "p.glb"))
     assert gltf.meshes[0].primitives[0].mode == pygltflib.POINTS
 
@@ -173,9 +174,9 @@ def test_point_cloud_gltf(tmp_path):
 def test_bad_options(tmp_path):
     v, f = talking_sphere(4)
     with pytest.raises(ExportError, match="max_error"):
-        write_animation(tmp_path / "a.glb", v, f, 30, max_error=0)
+        write_animation(tmp_path / "a.glb", make_animation(v, f, 30), max_error=0)
     with pytest.raises(ExportError, match="max_targets"):
-        write_animation(tmp_path / "a.glb", v, f, 30, max_targets=-1)
+        write_animation(tmp_path / "a.glb", make_animation(v, f, 30), max_targets=-1)
 
 
 def test_library_reader_agrees_with_the_independent_decoder(tmp_path):
@@ -183,7 +184,7 @@ def test_library_reader_agrees_with_the_independent_decoder(tmp_path):
 
     v, f = talking_sphere(9, rank=2)
     for ext in (".gltf", ".glb"):
-        write_animation(tmp_path / f"a{ext}", v, f, 30)
+        write_animation(tmp_path / f"a{ext}", make_animation(v, f, 30))
         ours, faces, times = read_gltf_animation(tmp_path / f"a{ext}")
         ref, ref_faces, ref_times, _ = decode_animation(tmp_path / f"a{ext}")
         np.testing.assert_allclose(ours, ref, atol=1e-7)

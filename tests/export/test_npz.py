@@ -8,6 +8,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.npz import read_npz
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 
@@ -16,7 +17,7 @@ def test_npz_contract(tmp_path):
     wav = tmp_path / "speech.wav"
     wav.write_bytes(b"RIFF")
     out = tmp_path / "anim.npz"
-    write_animation(out, v.astype(np.float64), f.astype(np.int32), 30, audio_path=wav)
+    write_animation(out, make_animation(v.astype(np.float64), f.astype(np.int32), 30, audio_path=wav))
     with np.load(out, allow_pickle=False) as d:
         assert set(d.files) == {"vertices", "faces", "fps", "audio_path"}
         assert d["vertices"].dtype == np.float32 and d["vertices"].shape == v.shape
@@ -30,16 +31,16 @@ def test_npz_contract(tmp_path):
 def test_npz_with_waveform_and_compression(tmp_path):
     v, f = talking_sphere(3)
     wave = np.linspace(-0.5, 0.5, 1600, dtype=np.float32)
-    write_animation(tmp_path / "a.npz", v, f, 24, audio=(wave, 16000), compress=True)
+    write_animation(tmp_path / "a.npz", make_animation(v, f, 24, audio=(wave, 16000)), compress=True)
     back = read_npz(tmp_path / "a.npz")
     np.testing.assert_array_equal(back.audio, wave)
-    assert back.audio_sample_rate == 16000 and back.audio_path == "" and back.fps == 24.0
+    assert back.sample_rate == 16000 and back.audio_path is None and back.fps == 24.0
 
 
 def test_npz_point_cloud(tmp_path):
     v, _ = talking_sphere(2)
-    write_animation(tmp_path / "p.npz", v, None, 30)
-    assert read_npz(tmp_path / "p.npz").faces.shape == (0, 3)
+    write_animation(tmp_path / "p.npz", make_animation(v, None, 30))
+    assert read_npz(tmp_path / "p.npz").faces is None
 
 
 def test_read_npz_errors(tmp_path):
@@ -54,6 +55,6 @@ def test_read_npz_errors(tmp_path):
 def test_bad_waveform(tmp_path):
     v, f = talking_sphere(2)
     with pytest.raises(ExportError, match="NaN"):
-        write_animation(tmp_path / "a.npz", v, f, 30, audio=(np.full(10, np.nan), 16000))
+        write_animation(tmp_path / "a.npz", make_animation(v, f, 30, audio=(np.full(10, np.nan), 16000)))
     with pytest.raises(ExportError, match="sample rate"):
-        write_animation(tmp_path / "a.npz", v, f, 30, audio=(np.zeros(10), 0))
+        write_animation(tmp_path / "a.npz", make_animation(v, f, 30, audio=(np.zeros(10), 0)))

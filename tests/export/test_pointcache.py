@@ -10,6 +10,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.pointcache import read_mdd, read_pc2, write_mdd, write_pc2
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 # 2 frames x 3 points, values chosen to be exact in float32
@@ -42,9 +43,9 @@ def mdd_bytes(frames: np.ndarray, fps: float) -> bytes:
 
 
 def test_pc2_writer_matches_the_format_byte_for_byte(tmp_path):
-    write_pc2(tmp_path / "a.pc2", FRAMES, None, 30.0)
+    write_pc2(tmp_path / "a.pc2", make_animation(FRAMES, None, 30.0))
     assert (tmp_path / "a.pc2").read_bytes() == pc2_bytes(FRAMES)
-    write_pc2(tmp_path / "b.pc2", FRAMES, None, 30.0, start_frame=1.0, sample_rate=0.5)
+    write_pc2(tmp_path / "b.pc2", make_animation(FRAMES, None, 30.0), start_frame=1.0, sample_rate=0.5)
     assert (tmp_path / "b.pc2").read_bytes() == pc2_bytes(FRAMES, 1.0, 0.5)
 
 
@@ -58,7 +59,7 @@ def test_pc2_reader_on_hand_built_bytes(tmp_path):
 
 
 def test_mdd_writer_matches_the_format_byte_for_byte(tmp_path):
-    write_mdd(tmp_path / "a.mdd", FRAMES, None, 25.0)
+    write_mdd(tmp_path / "a.mdd", make_animation(FRAMES, None, 25.0))
     assert (tmp_path / "a.mdd").read_bytes() == mdd_bytes(FRAMES, 25.0)
 
 
@@ -72,8 +73,8 @@ def test_mdd_reader_on_hand_built_bytes(tmp_path):
 
 
 def test_endianness_differs(tmp_path):
-    write_pc2(tmp_path / "a.pc2", FRAMES, None, 30.0)
-    write_mdd(tmp_path / "a.mdd", FRAMES, None, 30.0)
+    write_pc2(tmp_path / "a.pc2", make_animation(FRAMES, None, 30.0))
+    write_mdd(tmp_path / "a.mdd", make_animation(FRAMES, None, 30.0))
     pc2 = (tmp_path / "a.pc2").read_bytes()
     mdd = (tmp_path / "a.mdd").read_bytes()
     assert pc2[12:16] == b"\x01\x00\x00\x00" and pc2[16:20] == b"\x03\x00\x00\x00"
@@ -83,7 +84,7 @@ def test_endianness_differs(tmp_path):
 @pytest.mark.parametrize("ext,reader", [(".pc2", read_pc2), (".mdd", read_mdd)])
 def test_round_trip_through_write_animation(tmp_path, ext, reader):
     v, f = talking_sphere(9)
-    write_animation(tmp_path / f"a{ext}", v, f, 30)
+    write_animation(tmp_path / f"a{ext}", make_animation(v, f, 30))
     back = reader(tmp_path / f"a{ext}")
     np.testing.assert_array_equal(back.vertices, v)
 
@@ -91,7 +92,7 @@ def test_round_trip_through_write_animation(tmp_path, ext, reader):
 @pytest.mark.parametrize("ext,reader", [(".pc2", read_pc2), (".mdd", read_mdd)])
 def test_truncated_files_are_rejected(tmp_path, ext, reader):
     p = tmp_path / f"a{ext}"
-    write_animation(p, FRAMES, None, 30)
+    write_animation(p, make_animation(FRAMES, None, 30))
     data = p.read_bytes()
     p.write_bytes(data[:-4])
     with pytest.raises(ExportError, match="truncated"):

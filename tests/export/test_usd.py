@@ -9,6 +9,7 @@ from pxr import Usd, UsdGeom, UsdMedia
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.usd import read_usd
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 
@@ -17,7 +18,7 @@ def test_time_sampled_points_round_trip(tmp_path, ext):
     v, f = talking_sphere(12)
     wav = tmp_path / "speech.wav"
     wav.write_bytes(b"RIFF")
-    write_animation(tmp_path / f"anim{ext}", v, f, 24, audio_path=wav)
+    write_animation(tmp_path / f"anim{ext}", make_animation(v, f, 24, audio_path=wav))
     stage = Usd.Stage.Open(str(tmp_path / f"anim{ext}"))
     assert stage.GetTimeCodesPerSecond() == 24 and stage.GetFramesPerSecond() == 24
     assert stage.GetStartTimeCode() == 0 and stage.GetEndTimeCode() == 11
@@ -46,15 +47,15 @@ def test_time_sampled_points_round_trip(tmp_path, ext):
 
 def test_usda_is_text_and_usdc_is_crate(tmp_path):
     v, f = talking_sphere(3)
-    write_animation(tmp_path / "a.usda", v, f, 30)
-    write_animation(tmp_path / "a.usdc", v, f, 30)
+    write_animation(tmp_path / "a.usda", make_animation(v, f, 30))
+    write_animation(tmp_path / "a.usdc", make_animation(v, f, 30))
     assert (tmp_path / "a.usda").read_bytes().startswith(b"#usda 1.0")
     assert (tmp_path / "a.usdc").read_bytes().startswith(b"PXR-USDC")
 
 
 def test_meters_per_unit_and_reader(tmp_path):
     v, f = talking_sphere(4)
-    write_animation(tmp_path / "mm.usd", v * 1000, f, 30, meters_per_unit=0.001)
+    write_animation(tmp_path / "mm.usd", make_animation(v * 1000, f, 30), meters_per_unit=0.001)
     stage = Usd.Stage.Open(str(tmp_path / "mm.usd"))
     assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.001)
     verts, faces, fps = read_usd(tmp_path / "mm.usd")
@@ -65,7 +66,7 @@ def test_meters_per_unit_and_reader(tmp_path):
 
 def test_point_cloud_usd(tmp_path):
     v, _ = talking_sphere(3)
-    write_animation(tmp_path / "p.usda", v, None, 30)
+    write_animation(tmp_path / "p.usda", make_animation(v, None, 30))
     stage = Usd.Stage.Open(str(tmp_path / "p.usda"))
     assert stage.GetPrimAtPath("/Root/Face").IsA(UsdGeom.Points)
     verts, faces, _ = read_usd(tmp_path / "p.usda")
@@ -75,7 +76,7 @@ def test_point_cloud_usd(tmp_path):
 def test_bad_usd_options(tmp_path):
     v, f = talking_sphere(2)
     with pytest.raises(ExportError, match="meters_per_unit"):
-        write_animation(tmp_path / "a.usd", v, f, 30, meters_per_unit=0)
+        write_animation(tmp_path / "a.usd", make_animation(v, f, 30), meters_per_unit=0)
     with pytest.raises(ExportError, match="prim name"):
-        write_animation(tmp_path / "a.usd", v, f, 30, name="bad name")
+        write_animation(tmp_path / "a.usd", make_animation(v, f, 30), name="bad name")
     assert list(tmp_path.iterdir()) == []

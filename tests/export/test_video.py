@@ -9,6 +9,7 @@ import soundfile as sf
 
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
+from tests.support.animations import make_animation
 from tests.helpers import icosphere
 
 FPS = 10
@@ -51,7 +52,7 @@ def wav(tmp_path_factory):
 
 def test_mp4_with_audio(tmp_path, wav):
     v, f = opening_mouth()
-    res = write_animation(tmp_path / "a.mp4", v, f, FPS, audio_path=wav, size=96)
+    res = write_animation(tmp_path / "a.mp4", make_animation(v, f, FPS, audio_path=wav), size=96)
     info, frames = probe(tmp_path / "a.mp4")
     assert info["kinds"] == ["audio", "video"]
     assert info["codec"] == "h264" and info["pix_fmt"] == "yuv420p"
@@ -71,7 +72,7 @@ def test_mp4_with_audio(tmp_path, wav):
 def test_short_audio_is_padded_to_the_video(tmp_path):
     v, f = opening_mouth(20)
     wave = (0.1 * np.sin(np.arange(8000) / 3)).astype(np.float32)  # 0.5 s at 16 kHz
-    write_animation(tmp_path / "a.mp4", v, f, FPS, audio=(wave, 16000), size=64)
+    write_animation(tmp_path / "a.mp4", make_animation(v, f, FPS, audio=(wave, 16000)), size=64)
     info, frames = probe(tmp_path / "a.mp4")
     assert len(frames) == 20 and info["duration"] == pytest.approx(2.0, abs=0.1)
     assert "audio" in info["kinds"]
@@ -79,7 +80,7 @@ def test_short_audio_is_padded_to_the_video(tmp_path):
 
 def test_side_view_and_no_audio(tmp_path):
     v, f = opening_mouth(4, still=1)
-    res = write_animation(tmp_path / "a.mp4", v, f, 25, size=(64, 48), side_view=True)
+    res = write_animation(tmp_path / "a.mp4", make_animation(v, f, 25), size=(64, 48), side_view=True)
     info, frames = probe(tmp_path / "a.mp4")
     assert info["kinds"] == ["video"] and (info["width"], info["height"]) == (128, 48)
     assert len(frames) == 4 and any("silent" in n for n in res.notes)
@@ -88,7 +89,7 @@ def test_side_view_and_no_audio(tmp_path):
 def test_progress_callback_and_odd_sizes(tmp_path):
     v, f = opening_mouth(3, still=1)
     seen = []
-    write_animation(tmp_path / "a.mp4", v, f, 30, size=(63, 45),
+    write_animation(tmp_path / "a.mp4", make_animation(v, f, 30), size=(63, 45),
                     progress=lambda i, n: seen.append((i, n)))
     assert seen == [(1, 3), (2, 3), (3, 3)]
     info, _ = probe(tmp_path / "a.mp4")
@@ -100,11 +101,11 @@ def test_ffmpeg_failure_leaves_no_file(tmp_path):
     bad = tmp_path / "bad.wav"
     bad.write_bytes(b"this is not audio at all" * 10)
     with pytest.raises(ExportError, match="ffmpeg failed"):
-        write_animation(tmp_path / "a.mp4", v, f, 30, audio_path=bad, size=32)
+        write_animation(tmp_path / "a.mp4", make_animation(v, f, 30, audio_path=bad), size=32)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["bad.wav"]
 
 
 def test_video_needs_faces(tmp_path):
     v, _ = opening_mouth(2, still=1)
     with pytest.raises(ExportError, match="needs triangle faces"):
-        write_animation(tmp_path / "a.mp4", v, None, 30)
+        write_animation(tmp_path / "a.mp4", make_animation(v, None, 30))

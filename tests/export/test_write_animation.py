@@ -11,6 +11,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import FORMATS, detect_format, write_animation
 from scantalk.export import mesh_sequence
+from tests.support.animations import make_animation
 from tests.export.anim_data import talking_sphere
 
 SINGLE_FILE = ["a.npz", "a.pc2", "a.mdd", "a.gltf", "a.glb", "a.usd", "a.usda", "a.usdc"]
@@ -78,7 +79,7 @@ def test_bad_input_is_rejected_without_output(tmp_path, anim, name, case):
     v, f, fps = make(*anim)
     out = tmp_path / name
     with pytest.raises(ExportError, match=match):
-        write_animation(out, v, f, fps, format="ply" if name.endswith("/") else None)
+        write_animation(out, make_animation(v, f, fps), format="ply" if name.endswith("/") else None)
     assert list(tmp_path.iterdir()) == []
 
 
@@ -86,14 +87,14 @@ def test_bad_input_is_rejected_without_output(tmp_path, anim, name, case):
 def test_existing_output_needs_overwrite(tmp_path, anim, name):
     v, f = anim
     fmt = "obj" if name == "frames/" else None
-    first = write_animation(tmp_path / name, v, f, 30, format=fmt)
+    first = write_animation(tmp_path / name, make_animation(v, f, 30), format=fmt)
     before = {p: p.stat().st_mtime_ns for p in first.files}
     with pytest.raises(ExportError, match="--overwrite") as err:
-        write_animation(tmp_path / name, v, f, 30, format=fmt)
+        write_animation(tmp_path / name, make_animation(v, f, 30), format=fmt)
     assert str(first.files[0].parent if name == "frames/" else first.files[0]).rstrip("/") \
         in str(err.value)
     assert {p: p.stat().st_mtime_ns for p in first.files} == before
-    again = write_animation(tmp_path / name, v[::-1], f, 30, format=fmt, overwrite=True)
+    again = write_animation(tmp_path / name, make_animation(v[::-1], f, 30), format=fmt, overwrite=True)
     assert again.files == first.files
     names = sorted(p.name for p in tmp_path.rglob("*"))
     assert not [n for n in names if ".tmp" in n or n.endswith(".old")]
@@ -101,22 +102,22 @@ def test_existing_output_needs_overwrite(tmp_path, anim, name):
 
 def test_missing_folder(tmp_path, anim):
     with pytest.raises(ExportError, match="does not exist"):
-        write_animation(tmp_path / "nope" / "a.npz", *anim, 30)
+        write_animation(tmp_path / "nope" / "a.npz", make_animation(*anim, 30))
     with pytest.raises(ExportError, match="does not exist"):
-        write_animation(tmp_path / "nope" / "frames", *anim, 30, format="ply")
+        write_animation(tmp_path / "nope" / "frames", make_animation(*anim, 30), format="ply")
 
 
 def test_parent_is_a_file(tmp_path, anim):
     (tmp_path / "file").write_text("x")
     with pytest.raises(ExportError, match="not a folder"):
-        write_animation(tmp_path / "file" / "a.pc2", *anim, 30)
+        write_animation(tmp_path / "file" / "a.pc2", make_animation(*anim, 30))
 
 
 def test_unwritable_folder_message(tmp_path, anim, monkeypatch):
     # root ignores permission bits, so simulate the check's view of a read-only folder
     monkeypatch.setattr(os, "access", lambda *a, **k: False)
     with pytest.raises(ExportError, match="not writable"):
-        write_animation(tmp_path / "a.glb", *anim, 30)
+        write_animation(tmp_path / "a.glb", make_animation(*anim, 30))
     assert list(tmp_path.iterdir()) == []
 
 
@@ -128,7 +129,7 @@ def test_read_only_folder(tmp_path, anim):
     ro.chmod(0o555)
     try:
         with pytest.raises(ExportError, match="not writable"):
-            write_animation(ro / "a.npz", *anim, 30)
+            write_animation(ro / "a.npz", make_animation(*anim, 30))
     finally:
         ro.chmod(0o755)
 
@@ -146,18 +147,18 @@ def test_failure_mid_write_leaves_nothing(tmp_path, anim, monkeypatch):
 
     monkeypatch.setattr(mesh_sequence._PlyFormatter, "frame", flaky)
     with pytest.raises(ExportError, match="disk full"):
-        write_animation(tmp_path / "frames", v, f, 30, format="ply")
+        write_animation(tmp_path / "frames", make_animation(v, f, 30), format="ply")
     assert list(tmp_path.iterdir()) == []
     calls["n"] = 0
     with pytest.raises(ExportError, match="disk full"):
-        write_animation(tmp_path / "f_%04d.ply", v, f, 30)
+        write_animation(tmp_path / "f_%04d.ply", make_animation(v, f, 30))
     assert list(tmp_path.iterdir()) == []
 
 
 def test_failure_in_single_file_writer_keeps_old_output(tmp_path, anim, monkeypatch):
     v, f = anim
     out = tmp_path / "a.npz"
-    write_animation(out, v, f, 30)
+    write_animation(out, make_animation(v, f, 30))
     old = out.read_bytes()
 
     def boom(*a, **k):
@@ -165,26 +166,26 @@ def test_failure_in_single_file_writer_keeps_old_output(tmp_path, anim, monkeypa
 
     monkeypatch.setattr(np, "savez", boom)
     with pytest.raises(ExportError, match="simulated crash"):
-        write_animation(out, v * 2, f, 30, overwrite=True)
+        write_animation(out, make_animation(v * 2, f, 30), overwrite=True)
     assert out.read_bytes() == old
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.npz"]
 
 
 def test_unknown_option_is_an_export_error(tmp_path, anim):
     with pytest.raises(ExportError, match="unexpected keyword"):
-        write_animation(tmp_path / "a.npz", *anim, 30, colour="red")
+        write_animation(tmp_path / "a.npz", make_animation(*anim, 30), colour="red")
 
 
 def test_audio_notes_for_formats_without_audio(tmp_path, anim):
     wav = tmp_path / "a.wav"
     wav.write_bytes(b"RIFF")
-    res = write_animation(tmp_path / "a.pc2", *anim, 30, audio_path=wav)
+    res = write_animation(tmp_path / "a.pc2", make_animation(*anim, 30, audio_path=wav))
     assert any("cannot hold audio" in n for n in res.notes)
     with pytest.raises(ExportError, match="audio file"):
-        write_animation(tmp_path / "b.npz", *anim, 30, audio_path=tmp_path / "missing.wav")
+        write_animation(tmp_path / "b.npz", make_animation(*anim, 30, audio_path=tmp_path / "missing.wav"))
 
 
 def test_result_is_path_like(tmp_path, anim):
-    res = write_animation(tmp_path / "a.npz", *anim, 30)
+    res = write_animation(tmp_path / "a.npz", make_animation(*anim, 30))
     assert Path(os.fspath(res)) == tmp_path / "a.npz"
     assert res.size_bytes == (tmp_path / "a.npz").stat().st_size > 0

@@ -5,12 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from dataclasses import replace
 from pathlib import Path
+
+from scantalk.export import detect_format, supported_formats, write_animation
+from scantalk.export.npz import read_npz
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from scantalk.export import supported_formats
-
     p = sub.add_parser(
         "export",
         help="convert an animation .npz (from `scantalk animate`) to OBJ/PLY, PC2, MDD, glTF, USD or MP4",
@@ -48,9 +50,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.export import detect_format, write_animation
-    from scantalk.export.npz import read_npz
-
     anim = read_npz(args.animation)
     fmt = detect_format(args.output, args.format)
     audio_path = args.audio
@@ -59,9 +58,11 @@ def run(args: argparse.Namespace) -> int:
         if not candidate.is_absolute() and not candidate.exists():
             candidate = args.animation.parent / candidate
         audio_path = candidate if candidate.exists() else None
-    audio = None
-    if audio_path is None and anim.audio is not None:
-        audio = (anim.audio, anim.audio_sample_rate)
+    # An audio file (given, or recorded and still there) is used instead of the embedded waveform.
+    anim = replace(
+        anim, fps=args.fps or anim.fps, audio_path=str(audio_path) if audio_path is not None else None,
+        audio=anim.audio if audio_path is None else None,
+    )
     opts: dict = {}
     if fmt.name == "mp4":
         size = args.size if len(args.size) == 2 else [args.size[0], args.size[0]]
@@ -71,10 +72,7 @@ def run(args: argparse.Namespace) -> int:
         opts.update(max_error=args.max_error, max_targets=args.max_targets)
     elif fmt.name == "usd":
         opts.update(meters_per_unit=args.meters_per_unit)
-    faces = anim.faces if anim.faces.size else None
-    res = write_animation(args.output, anim.vertices, faces, args.fps or anim.fps,
-                          audio_path=audio_path, audio=audio, format=args.format,
-                          overwrite=args.overwrite, **opts)
+    res = write_animation(args.output, anim, format=args.format, overwrite=args.overwrite, **opts)
     summary = {"output": str(res.path), "format": res.format, "files": len(res.files),
                "bytes": res.size_bytes, "notes": res.notes, **res.info}
     if args.json:

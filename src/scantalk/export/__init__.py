@@ -14,7 +14,8 @@ usd        ``.usd`` ``.usda`` ``.usdc`` :mod:`scantalk.export.usd` (time-sampled
 mp4        ``anim.mp4``                 :mod:`scantalk.export.video` (CPU render + ffmpeg)
 =========  ===========================  =====================================================
 
-Every writer validates its input, refuses to replace an existing output unless
+Every writer takes the one record, :class:`scantalk.animation.Animation` (``write_x(path, anim,
+**opts)``), checks it once (:meth:`~scantalk.animation.Animation.validated`), refuses to replace an existing output unless
 ``overwrite=True``, and writes atomically (temporary file / folder + rename).
 """
 
@@ -26,16 +27,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
 from scantalk.export._common import ExportResult
 from scantalk.export.gltf import read_gltf_animation
+from scantalk.export.mesh_sequence import is_pattern
 from scantalk.export.npz import read_npz
 from scantalk.export.pointcache import read_mdd, read_pc2
 from scantalk.export.usd import read_usd
 
-__all__ = ["FORMATS", "ExportFormat", "ExportResult", "detect_format", "write_animation",
+__all__ = ["Animation", "FORMATS", "ExportFormat", "ExportResult", "detect_format", "write_animation",
            "supported_formats", "read_npz", "read_pc2", "read_mdd", "read_gltf_animation",
            "read_usd"]
 
@@ -112,8 +113,6 @@ def detect_format(path: str | os.PathLike[str], format: str | None = None) -> Ex
         ExportError: unknown format or extension (lists the supported ones), or a mesh-sequence
             extension on a single file name (needs a folder or a ``%04d`` pattern).
     """
-    from scantalk.export.mesh_sequence import is_pattern
-
     p = Path(path)
     raw = str(path)
     if format is not None:
@@ -145,12 +144,8 @@ def detect_format(path: str | os.PathLike[str], format: str | None = None) -> Ex
 
 def write_animation(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     format: str | None = None,
     overwrite: bool = False,
     **opts: Any,
@@ -159,14 +154,13 @@ def write_animation(
 
     Args:
         path: output file, folder (obj/ply sequences) or ``%04d`` pattern.
-        vertices: (T, V, 3) float positions per frame, in the caller's frame and units.
-        faces: (F, 3) int64 triangle indices (None for a point cloud: npz, pc2, mdd, ply, usd,
-            gltf only).
-        fps: frames per second (> 0).
-        audio_path: the audio file that goes with the animation (npz: stored path; glTF: URI in
-            extras; USD: SpatialAudio prim; mp4: muxed; PC2/MDD/OBJ/PLY: not storable).
-        audio: ``(waveform (N,) float32, sample_rate)``, used where a file is not given (mp4:
-            muxed; npz: stored; glTF/USD: written next to the output as ``<stem>.wav``).
+        anim: the animation: (T, V, 3) vertices in the caller's frame and units, faces (None for
+            a point cloud: npz, pc2, mdd, ply, usd, gltf only), fps, and the audio that goes with
+            it: ``anim.audio_path`` (npz: stored path; glTF: URI in extras; USD: SpatialAudio
+            prim; mp4: muxed; PC2/MDD/OBJ/PLY: not storable) or ``anim.audio`` at
+            ``anim.sample_rate`` Hz, used where no file is given (mp4: muxed; npz: stored;
+            glTF/USD: written next to the output as ``<stem>.wav``). Checked once here
+            (:meth:`Animation.validated`).
         format: one of :data:`FORMATS` (or ``usda``/``usdc``/``video``); default from the path.
         overwrite: replace an existing output (otherwise ExportError suggesting --overwrite).
         **opts: format-specific options (see each writer), e.g. ``max_error`` / ``max_targets``
@@ -179,19 +173,19 @@ def write_animation(
     Raises:
         ExportError: unsupported format, bad input, existing or unwritable output.
     """
+    if not isinstance(anim, Animation):
+        raise ExportError(f"{path}: write_animation takes a scantalk.animation.Animation "
+                          f"(build one with Animation.checked(vertices, faces, fps)), got {type(anim).__name__}")
     fmt = detect_format(path, format)
+    anim = anim.validated(path, require_faces=fmt.name == "mp4")
     kwargs: dict[str, Any] = dict(fmt.fixed_options)
     kwargs.update(opts)
     kwargs["overwrite"] = overwrite
     notes: list[str] = []
-    if fmt.name in _NO_AUDIO:
-        if audio_path is not None or audio is not None:
-            notes.append(f"{fmt.name.upper()} cannot hold audio; the audio was not exported")
-    else:
-        kwargs["audio_path"] = audio_path
-        kwargs["audio"] = audio
+    if fmt.name in _NO_AUDIO and anim.has_audio:
+        notes.append(f"{fmt.name.upper()} cannot hold audio; the audio was not exported")
     try:
-        result = fmt.writer(path, vertices, faces, fps, **kwargs)
+        result = fmt.writer(path, anim, **kwargs)
     except TypeError as exc:
         if "unexpected keyword" in str(exc):
             raise ExportError(f"{path}: {exc} (format {fmt.name!r})") from exc

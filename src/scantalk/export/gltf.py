@@ -22,14 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
 from scantalk.export._common import (
     ExportResult,
     atomic_file,
     check_destination,
     relative_reference,
-    validate_animation,
-    validate_audio,
     write_wav,
 )
 
@@ -174,13 +173,9 @@ def default_max_error(vertices: np.ndarray, relative_error: float) -> float:
 
 def write_gltf(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
     binary: bool | None = None,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     overwrite: bool = False,
     max_error: float | None = None,
     relative_error: float = 3e-4,
@@ -192,13 +187,8 @@ def write_gltf(
 
     Args:
         path: ``.gltf`` (JSON, buffer embedded as base64) or ``.glb`` (binary).
-        vertices: (T, V, 3) positions per frame.
-        faces: (F, 3) triangles, or None (exported as POINTS).
-        fps: frames per second (animation times are ``t / fps`` seconds).
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         binary: force GLB (True) or JSON (False); default from the extension.
-        audio_path: audio file to reference (relative URI in ``extras``; not embedded).
-        audio: ``(waveform, sample_rate)`` with no file: written next to the output as
-            ``<stem>.wav`` and referenced.
         overwrite: replace existing outputs.
         max_error: error bound in the input units (e.g. 1e-4 for 0.1 mm in metres); default
             ``relative_error`` x frame 0's bounding-box diagonal (3e-4 x ~0.3 m ~ 0.1 mm for a
@@ -213,8 +203,7 @@ def write_gltf(
     from scantalk.export.render import vertex_normals
 
     dest = Path(path)
-    anim = validate_animation(vertices, faces, fps, path=dest)
-    aud = validate_audio(audio_path, audio, path=dest)
+    anim = anim.validated(dest)
     if binary is None:
         binary = dest.suffix.lower() == ".glb"
     if int(max_targets) < 0:
@@ -284,14 +273,14 @@ def write_gltf(
 
     audio_ref: str | None = None
     sidecar: Path | None = None
-    if aud.path is not None:
-        audio_ref = relative_reference(aud.path, dest)
-    elif aud.waveform is not None:
+    if anim.audio_path:
+        audio_ref = relative_reference(anim.audio_path, dest)
+    elif anim.audio is not None:
         sidecar = dest.with_suffix(".wav")
         audio_ref = sidecar.name
     info = {"targets": k, "max_error": pca.max_error, "rms_error": pca.rms_error,
             "error_bound": bound, "frames": anim.num_frames, "fps": anim.fps}
-    extras = {"scantalk": {**info, "duration_s": anim.duration,
+    extras = {"scantalk": {**info, "duration_s": anim.duration_s,
                            "basis": "pca: base = mean shape, targets = principal displacements"}}
     if audio_ref is not None:
         extras["scantalk"]["audio"] = {"uri": audio_ref, "note": AUDIO_NOTE}
@@ -313,7 +302,7 @@ def write_gltf(
     check_destination(dest, overwrite)
     if sidecar is not None:
         with atomic_file(sidecar, overwrite=overwrite) as tmp_wav:
-            write_wav(tmp_wav, aud)
+            write_wav(tmp_wav, anim)
         files.append(sidecar)
     with atomic_file(dest, overwrite=overwrite) as tmp:
         if binary:

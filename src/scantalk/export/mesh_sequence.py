@@ -23,14 +23,13 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
 from scantalk.export._common import (
     ExportResult,
     atomic_folder,
     check_destination,
     relative_reference,
-    validate_animation,
-    validate_audio,
     write_wav,
 )
 
@@ -105,13 +104,9 @@ class _PlyFormatter:
 
 def write_mesh_sequence(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
     format: str | None = None,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     overwrite: bool = False,
     ascii: bool = False,
     precision: int = 9,
@@ -121,13 +116,8 @@ def write_mesh_sequence(
 
     Args:
         path: a folder (then ``format`` is required) or a pattern such as ``frame_%04d.ply``.
-        vertices: (T, V, 3) positions per frame.
-        faces: (F, 3) triangles (None: points only, PLY recommended).
-        fps: frames per second (recorded in ``sequence.json`` for folder outputs).
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         format: ``"obj"`` or ``"ply"`` (default: the pattern's extension).
-        audio_path: recorded in ``sequence.json`` (folder outputs).
-        audio: ``(waveform, sample_rate)``: written as ``audio.wav`` in a folder output when no
-            ``audio_path`` is given (ignored for patterns: mesh files cannot hold audio).
         overwrite: replace an existing non-empty folder or existing frame files.
         ascii: PLY as text instead of binary little-endian.
         precision: significant digits of text coordinates.
@@ -145,8 +135,7 @@ def write_mesh_sequence(
         raise ExportError(f"{dest}: precision must be within 1..17 significant digits")
     if int(start_number) < 0:
         raise ExportError(f"{dest}: start_number must be >= 0")
-    anim = validate_animation(vertices, faces, fps, path=dest)
-    aud = validate_audio(audio_path, audio, path=dest)
+    anim = anim.validated(dest)
     formatter: _ObjFormatter | _PlyFormatter
     if fmt == "obj":
         formatter = _ObjFormatter(anim.faces, int(precision))
@@ -157,15 +146,15 @@ def write_mesh_sequence(
     names = [name_pattern % (i + int(start_number)) for i in range(anim.num_frames)]
     if len(set(names)) != len(names):
         raise ExportError(f"{dest}: the pattern gives several frames the same file name")
-    notes = ["mesh files cannot hold audio"] if aud.present else []
+    notes = ["mesh files cannot hold audio"] if anim.has_audio else []
 
     if not pattern:
         with atomic_folder(dest, overwrite=overwrite) as tmp:
             for name, v in zip(names, anim.vertices):
                 (tmp / name).write_bytes(formatter.frame(v))
-            audio_ref = relative_reference(aud.path, dest / "x") if aud.path else None
-            if aud.path is None and aud.waveform is not None:
-                write_wav(tmp / "audio.wav", aud)
+            audio_ref = relative_reference(anim.audio_path, dest / "x") if anim.audio_path else None
+            if not anim.audio_path and anim.audio is not None:
+                write_wav(tmp / "audio.wav", anim)
                 audio_ref = "audio.wav"
                 notes = ["audio written to the folder as audio.wav"]
             meta = {"format": "scantalk-mesh-sequence", "version": 1, "fps": anim.fps,

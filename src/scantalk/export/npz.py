@@ -13,29 +13,24 @@ from __future__ import annotations
 
 import os
 import zipfile
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from scantalk.animation import Animation
+from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import ExportError
 from scantalk.export._common import (
     ExportResult,
     atomic_file,
-    validate_animation,
-    validate_audio,
 )
 
 
 def write_npz(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     overwrite: bool = False,
     compress: bool = False,
 ) -> ExportResult:
@@ -43,26 +38,21 @@ def write_npz(
 
     Args:
         path: output file (``.npz``).
-        vertices: (T, V, 3) positions per frame (stored float32).
-        faces: (F, 3) int triangle indices or None.
-        fps: frames per second.
-        audio_path: audio file to record (stored as given, as a string).
-        audio: optional ``(waveform (N,) float32, sample_rate)`` stored alongside.
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         overwrite: replace an existing file.
         compress: use ``np.savez_compressed`` (smaller, slower).
     """
     dest = Path(path)
-    anim = validate_animation(vertices, faces, fps, path=dest)
-    aud = validate_audio(audio_path, audio, path=dest)
+    anim = anim.validated(dest)
     arrays: dict[str, np.ndarray] = {
         "vertices": anim.vertices,
         "faces": anim.faces if anim.faces is not None else np.zeros((0, 3), np.int64),
         "fps": np.asarray(anim.fps, dtype=np.float64),
-        "audio_path": np.asarray(str(aud.path) if aud.path is not None else "", dtype=np.str_),
+        "audio_path": np.asarray(anim.audio_path or "", dtype=np.str_),
     }
-    if aud.waveform is not None:
-        arrays["audio"] = aud.waveform
-        arrays["audio_sample_rate"] = np.asarray(aud.sample_rate, dtype=np.int64)
+    if anim.audio is not None:
+        arrays["audio"] = anim.audio
+        arrays["audio_sample_rate"] = np.asarray(anim.sample_rate, dtype=np.int64)
     save = np.savez_compressed if compress else np.savez
     with atomic_file(dest, overwrite=overwrite) as tmp:
         with open(tmp, "wb") as fh:
@@ -70,20 +60,11 @@ def write_npz(
     return ExportResult(dest, "npz", [dest])
 
 
-@dataclass(frozen=True)
-class NpzAnimation:
-    """An animation read back from ``.npz`` (see the module doc for the keys)."""
+def read_npz(path: str | os.PathLike[str]) -> Animation:
+    """Read an ``.npz`` written by :func:`write_npz` (no pickles) as an :class:`Animation`.
 
-    vertices: np.ndarray
-    faces: np.ndarray
-    fps: float
-    audio_path: str
-    audio: np.ndarray | None
-    audio_sample_rate: int
-
-
-def read_npz(path: str | os.PathLike[str]) -> NpzAnimation:
-    """Read an ``.npz`` written by :func:`write_npz` (no pickles).
+    The record is checked like any writer input (shapes, finiteness, face indices); its
+    ``audio_path`` is returned as stored, whether or not the file still exists there.
 
     Raises:
         ExportError: missing file, not an npz, or missing / malformed keys.
@@ -99,14 +80,10 @@ def read_npz(path: str | os.PathLike[str]) -> NpzAnimation:
     for key in ("vertices", "faces", "fps"):
         if key not in d:
             raise ExportError(f"{p}: missing key {key!r} (has {sorted(d)})")
-    v = d["vertices"]
-    if v.ndim != 3 or v.shape[2] != 3:
-        raise ExportError(f"{p}: 'vertices' must have shape (T, V, 3), got {v.shape}")
-    return NpzAnimation(
-        vertices=v,
-        faces=d["faces"],
-        fps=float(d["fps"]),
-        audio_path=str(d.get("audio_path", "")),
-        audio=d.get("audio"),
-        audio_sample_rate=int(d.get("audio_sample_rate", 0)),
+    audio = d.get("audio")
+    anim = Animation.checked(
+        d["vertices"], d["faces"], d["fps"], audio=audio,
+        sample_rate=int(d.get("audio_sample_rate", 0)) if audio is not None else SAMPLE_RATE, name=p,
     )
+    anim.audio_path = str(d.get("audio_path", "")) or None
+    return anim

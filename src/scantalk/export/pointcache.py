@@ -30,8 +30,9 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
-from scantalk.export._common import ExportResult, atomic_file, validate_animation
+from scantalk.export._common import ExportResult, atomic_file
 
 PC2_MAGIC = b"POINTCACHE2\0"
 PC2_HEADER = struct.Struct("<12siiffi")  # 32 bytes
@@ -40,9 +41,7 @@ MDD_HEADER = struct.Struct(">ii")  # 8 bytes
 
 def write_pc2(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None = None,
-    fps: float = 30.0,
+    anim: Animation,
     *,
     overwrite: bool = False,
     start_frame: float = 0.0,
@@ -52,15 +51,13 @@ def write_pc2(
 
     Args:
         path: output ``.pc2`` file.
-        vertices: (T, V, 3) positions per frame (float32 on disk).
-        faces: ignored (validated if given: PC2 stores only points).
-        fps: frames per second (validated; PC2 has no field for it).
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         overwrite: replace an existing file.
         start_frame: the header's startFrame.
         sample_rate: the header's sampleRate, in frames between samples (1.0 = every frame).
     """
     dest = Path(path)
-    anim = validate_animation(vertices, faces, fps, path=dest)
+    anim = anim.validated(dest)
     if not (np.isfinite(start_frame) and np.isfinite(sample_rate) and sample_rate > 0):
         raise ExportError(f"{dest}: start_frame must be finite and sample_rate > 0")
     header = PC2_HEADER.pack(PC2_MAGIC, 1, anim.num_vertices, float(start_frame),
@@ -75,9 +72,7 @@ def write_pc2(
 
 def write_mdd(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None = None,
-    fps: float = 30.0,
+    anim: Animation,
     *,
     overwrite: bool = False,
     start_time: float = 0.0,
@@ -86,14 +81,12 @@ def write_mdd(
 
     Args:
         path: output ``.mdd`` file.
-        vertices: (T, V, 3) positions per frame (big-endian float32 on disk).
-        faces: ignored (validated if given: MDD stores only points).
-        fps: frames per second.
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         overwrite: replace an existing file.
         start_time: time of the first frame, in seconds.
     """
     dest = Path(path)
-    anim = validate_animation(vertices, faces, fps, path=dest)
+    anim = anim.validated(dest)
     times = (float(start_time) + np.arange(anim.num_frames, dtype=np.float64) / anim.fps)
     with atomic_file(dest, overwrite=overwrite) as tmp:
         with open(tmp, "wb") as fh:

@@ -20,14 +20,13 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
 from scantalk.export._common import (
     ExportResult,
     atomic_file,
     check_destination,
     relative_reference,
-    validate_animation,
-    validate_audio,
     write_wav,
 )
 
@@ -36,12 +35,8 @@ USD_SUFFIXES = (".usd", ".usda", ".usdc")
 
 def write_usd(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     overwrite: bool = False,
     meters_per_unit: float = 1.0,
     name: str = "Face",
@@ -50,12 +45,7 @@ def write_usd(
 
     Args:
         path: ``.usd``, ``.usdc`` or ``.usda`` file.
-        vertices: (T, V, 3) positions per frame (float32 in the file).
-        faces: (F, 3) triangles, or None (a ``UsdGeom.Points`` prim).
-        fps: frames per second (= stage timeCodesPerSecond).
-        audio_path: audio file referenced by a ``UsdMedia.SpatialAudio`` prim.
-        audio: ``(waveform, sample_rate)`` with no file: written next to the output as
-            ``<stem>.wav`` and referenced.
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         overwrite: replace existing outputs.
         meters_per_unit: the stage's metersPerUnit (1.0 = the vertices are in metres).
         name: name of the mesh prim (a valid USD identifier).
@@ -65,8 +55,7 @@ def write_usd(
     dest = Path(path)
     if dest.suffix.lower() not in USD_SUFFIXES:
         raise ExportError(f"{dest}: a USD file must end with one of {', '.join(USD_SUFFIXES)}")
-    anim = validate_animation(vertices, faces, fps, path=dest)
-    aud = validate_audio(audio_path, audio, path=dest)
+    anim = anim.validated(dest)
     if not (np.isfinite(meters_per_unit) and meters_per_unit > 0):
         raise ExportError(f"{dest}: meters_per_unit must be > 0, got {meters_per_unit!r}")
     if not Sdf.Path.IsValidIdentifier(name):
@@ -75,9 +64,9 @@ def write_usd(
 
     audio_ref: str | None = None
     sidecar: Path | None = None
-    if aud.path is not None:
-        audio_ref = relative_reference(aud.path, dest)
-    elif aud.waveform is not None:
+    if anim.audio_path:
+        audio_ref = relative_reference(anim.audio_path, dest)
+    elif anim.audio is not None:
         sidecar = dest.with_suffix(".wav")
         audio_ref = sidecar.name
 
@@ -87,7 +76,7 @@ def write_usd(
     files = [dest]
     if sidecar is not None:
         with atomic_file(sidecar, overwrite=overwrite) as tmp_wav:
-            write_wav(tmp_wav, aud)
+            write_wav(tmp_wav, anim)
         files.append(sidecar)
     with atomic_file(dest, overwrite=overwrite) as tmp:
         stage = Usd.Stage.CreateNew(str(tmp))

@@ -21,13 +21,12 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.animation import Animation
 from scantalk.errors import ExportError
 from scantalk.export._common import (
     ExportResult,
     atomic_file,
     check_destination,
-    validate_animation,
-    validate_audio,
     write_wav,
 )
 from scantalk.export.render import Renderer
@@ -81,12 +80,8 @@ def _rendered(renderer: Renderer, vertices: np.ndarray, threads: int) -> Iterato
 
 def write_video(
     path: str | os.PathLike[str],
-    vertices: np.ndarray,
-    faces: np.ndarray | None,
-    fps: float,
+    anim: Animation,
     *,
-    audio_path: str | os.PathLike[str] | None = None,
-    audio: tuple[np.ndarray, int] | None = None,
     overwrite: bool = False,
     size: tuple[int, int] | int = 512,
     side_view: bool = False,
@@ -103,11 +98,7 @@ def write_video(
 
     Args:
         path: output ``.mp4``.
-        vertices: (T, V, 3) positions per frame.
-        faces: (F, 3) triangles (required).
-        fps: frames per second of the video.
-        audio_path: any audio file ffmpeg reads; muxed as AAC.
-        audio: ``(waveform, sample_rate)``, used when ``audio_path`` is None.
+        anim: the animation (vertices (T, V, 3) in the caller's units, faces, fps, audio).
         overwrite: replace an existing file.
         size: (width, height) per view in pixels, or one int for a square (made even).
         side_view: add a profile view to the right of the front view.
@@ -126,8 +117,7 @@ def write_video(
         ``width``, ``height``, ``views``, ``threads``.
     """
     dest = Path(path)
-    anim = validate_animation(vertices, faces, fps, path=dest, require_faces=True)
-    aud = validate_audio(audio_path, audio, path=dest)
+    anim = anim.validated(dest, require_faces=True)
     check_destination(dest, overwrite)
     wh = (int(size), int(size)) if isinstance(size, (int, np.integer)) else (int(size[0]),
                                                                                int(size[1]))
@@ -142,10 +132,10 @@ def write_video(
     exe = ffmpeg_executable()
 
     with tempfile.TemporaryDirectory(prefix=".scantalk-video-", dir=dest.parent) as work:
-        audio_file: Path | None = aud.path
-        if audio_file is None and aud.waveform is not None:
+        audio_file: Path | None = Path(anim.audio_path) if anim.audio_path else None
+        if audio_file is None and anim.audio is not None:
             audio_file = Path(work) / "audio.wav"
-            write_wav(audio_file, aud)
+            write_wav(audio_file, anim)
         with atomic_file(dest, overwrite=overwrite) as tmp:
             cmd = [exe, "-y", "-hide_banner", "-nostdin", "-loglevel", "error",
                    "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", f"{width}x{height}",
@@ -158,7 +148,7 @@ def write_video(
                 # pad with silence, then cut everything at exactly T / fps seconds (-shortest
                 # overshoots with apad because of the muxer's buffering)
                 cmd += ["-c:a", "aac", "-b:a", audio_bitrate, "-af", "apad",
-                        "-t", f"{anim.duration:.6f}"]
+                        "-t", f"{anim.duration_s:.6f}"]
             cmd += ["-movflags", "+faststart", "-f", "mp4", str(tmp)]
             err_path = Path(work) / "ffmpeg.log"
             t_start = time.perf_counter()
