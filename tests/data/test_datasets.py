@@ -21,7 +21,7 @@ from scantalk.data.datasets import (
     detect_format,
     open_dataset,
 )
-from scantalk.data.safe_pickle import load_pickle, loads_pickle
+from scantalk.safe_pickle import load_pickle, loads_pickle
 from scantalk.errors import DataError
 from tests.data import fixtures as fx
 

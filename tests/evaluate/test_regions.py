@@ -10,15 +10,8 @@ import scipy.io
 
 from scantalk.errors import DataError
 from scantalk.geometry.io import read_mesh
-from scantalk.geometry.regions import (
-    boundary_loops,
-    find_dataset_masks,
-    find_lip_and_upper_regions,
-    lip_and_upper_regions,
-    load_regions,
-    read_landmarks,
-    read_vertex_mask,
-)
+from scantalk.data.masks import find_dataset_masks, load_regions, read_landmarks, read_vertex_mask
+from scantalk.geometry.regions import boundary_loops, find_lip_and_upper_regions, lip_and_upper_regions
 from tests.data.fixtures import synthetic_face
 from tests.helpers import grid_mesh, icosphere
 

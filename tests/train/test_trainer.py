@@ -117,7 +117,8 @@ def test_frozen_encoder_trains_the_rest_and_saves_a_full_model(tiny, tmp_path: P
     # the saved model runs from raw audio and matches the feature path
     model = load_model(res.last_checkpoint).eval()
     from scantalk.data.datasets import open_dataset
-    from scantalk.train.trainer import StepModule, _sequence_to_sample
+    from scantalk.train.data import sequence_to_sample as _sequence_to_sample
+    from scantalk.train.step import StepModule
 
     ds = open_dataset(tiny[0])
     sample = _sequence_to_sample(ds[0], "generic")

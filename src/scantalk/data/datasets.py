@@ -46,7 +46,7 @@ from typing import Any, Literal
 import numpy as np
 
 from scantalk.data.audio import TARGET_SAMPLE_RATE, audio_duration, load_audio, load_audio_array
-from scantalk.data.safe_pickle import load_pickle
+from scantalk.safe_pickle import load_pickle
 from scantalk.errors import AudioError, DataError, MeshError, ScanTalkError
 
 __all__ = [

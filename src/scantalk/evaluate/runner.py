@@ -90,7 +90,7 @@ def resolve_masks(
     upper_mask: str | Path | None,
 ) -> Any:
     """Regions of one topology: the given files, else the dataset's published files in its folder, else derived."""
-    from scantalk.geometry.regions import find_dataset_masks, load_regions
+    from scantalk.data.masks import find_dataset_masks, load_regions
 
     if lip_mask is None or upper_mask is None:
         root = getattr(dataset, "root", None)

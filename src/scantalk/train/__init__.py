@@ -2,7 +2,12 @@
 
 * :mod:`scantalk.train.config` -- ``TrainConfig`` (TOML / JSON config files, every key documented)
 * :mod:`scantalk.train.losses` -- MSE (paper Eq. 7), lip-masked MSE, velocity along time
-* :mod:`scantalk.train.trainer` -- ``train(cfg, out_dir, resume=...)`` / ``Trainer``
+* :mod:`scantalk.train.trainer` -- ``train(cfg, out_dir, resume=...)`` / ``Trainer`` (the loop, validation)
+* :mod:`scantalk.train.data` -- datasets -> splits of lazily loaded, checked samples; the DataLoader
+* :mod:`scantalk.train.step` -- ``StepModule`` (one training forward, what DDP wraps), devices, seeds
+* :mod:`scantalk.train.state` -- checkpoints ``last`` / ``best``, the resumable state and resume
+* :mod:`scantalk.train.runlog` -- ``log.csv`` and TensorBoard
+* :mod:`scantalk.train.masks` -- lip / upper-face ids per dataset (files or derived)
 * :mod:`scantalk.train.distributed` -- DDP helpers (torchrun env, sharding, rank-0 I/O)
 * :mod:`scantalk.train.features` -- frozen-encoder feature cache
 

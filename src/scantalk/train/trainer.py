@@ -31,34 +31,37 @@ Frozen-encoder mode (``train.frozen_encoder``): the audio encoder is frozen and 
 are computed once per sequence and cached (:mod:`scantalk.train.features`); only the audio
 projection, the temporal module and the mesh encoder / decoder are trained. The saved model
 is still the full model (the frozen encoder's weights included) and runs from raw audio.
+
+This module is the loop and validation; the data wrapping is :mod:`scantalk.train.data`, the
+checkpoints and resume :mod:`scantalk.train.state`, the log :mod:`scantalk.train.runlog`.
 """
 
 from __future__ import annotations
 
-import csv
-import dataclasses
-import hashlib
 import json
 import logging
 import math
-import os
-import random
 import shutil
-import tempfile
 import time
 from collections.abc import Callable, Sequence
 from contextlib import nullcontext
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from safetensors.torch import load_file, save_file
+from tqdm.auto import tqdm
 
 from scantalk.atomic import atomic_write_text
-from scantalk.errors import CheckpointError, ConfigError, DataError, ScanTalkError
-from scantalk.train.config import DatasetSpec, TrainConfig, config_to_dict
+from scantalk.errors import ConfigError, DataError, ScanTalkError
+from scantalk.evaluate.metrics import compute_metrics
+from scantalk.geometry.cache import get_operators
+from scantalk.nn.checkpoint import load_model
+from scantalk.nn.diffusion_net import TorchOperators
+from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
+from scantalk.train.config import TrainConfig, config_to_dict
+from scantalk.train.data import LazyItem, SplitData, array_sha, load_dataset_splits, make_loader
 from scantalk.train.distributed import (
     DistInfo,
     all_reduce_mean,
@@ -68,267 +71,18 @@ from scantalk.train.distributed import (
     shutdown_distributed,
     wrap_model,
 )
+from scantalk.train.features import FeatureCache
 from scantalk.train.losses import scantalk_loss
+from scantalk.train.masks import DatasetMasks
+from scantalk.train.runlog import RunLog
+from scantalk.train.state import existing_checkpoint, load_last, state_dict_sha256, write_checkpoint
+from scantalk.train.step import StepModule, seed_everything, select_device, step_seed
 
 __all__ = ["Trainer", "TrainResult", "SplitData", "train", "select_device", "seed_everything", "StepModule", "state_dict_sha256"]
 
 log = logging.getLogger(__name__)
 
 TRAINER_STATE_VERSION = 1
-
-
-# ----------------------------------------------------------------------------------------------
-# small utilities
-
-
-def select_device(name: str, info: DistInfo | None = None) -> torch.device:
-    """``auto`` -> ``cuda:LOCAL_RANK`` when CUDA is available, else ``cpu``."""
-    local = 0 if info is None else info.local_rank
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise ConfigError("train.device = 'cuda' but no CUDA device is available")
-        return torch.device("cuda", local % max(torch.cuda.device_count(), 1))
-    return torch.device(name)
-
-
-def seed_everything(seed: int) -> None:
-    """Seed python's ``random``, numpy's global generator and torch (CPU and CUDA)."""
-    random.seed(seed)
-    np.random.seed(seed % (2**32))
-    torch.manual_seed(seed)
-
-
-def _step_seed(seed: int, rank: int, micro_step: int) -> int:
-    """A seed for one micro-step, independent of history (makes resume reproducible)."""
-    h = hashlib.sha256(f"{seed}/{rank}/{micro_step}".encode()).digest()
-    return int.from_bytes(h[:7], "little")
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, text, fsync=True)
-
-
-def _swap_in_directory(tmp: Path, target: Path) -> None:
-    """Replace ``target`` by the complete folder ``tmp`` (crash-safe).
-
-    ``target`` is renamed to ``target.old`` first; readers fall back to ``.old`` when
-    ``target`` is missing (a crash between the two renames), see :func:`_existing_checkpoint`.
-    """
-    old = target.with_name(target.name + ".old")
-    if old.exists():
-        shutil.rmtree(old)
-    if target.exists():
-        os.replace(target, old)
-    os.replace(tmp, target)
-    if old.exists():
-        shutil.rmtree(old, ignore_errors=True)
-
-
-def _existing_checkpoint(target: Path) -> Path | None:
-    """``target`` if it is complete, else ``target.old`` if that is complete, else None."""
-    for cand in (target, target.with_name(target.name + ".old")):
-        if (cand / "trainer_state.json").is_file() and (cand / "model.safetensors").is_file():
-            return cand
-    return None
-
-
-def _array_sha(*arrays: np.ndarray) -> str:
-    h = hashlib.sha1()
-    for a in arrays:
-        a = np.ascontiguousarray(a)
-        h.update(str(a.dtype).encode() + str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
-
-
-# ----------------------------------------------------------------------------------------------
-# data
-
-
-@dataclass
-class SplitData:
-    """The sequences of one split: ``items[i]`` loads sequence i (a ``Sequence`` record)."""
-
-    items: Sequence[Any]
-    datasets: list[str] = field(default_factory=list)  # dataset label of each item
-
-
-def _seq_field(seq: Any, name: str) -> Any:
-    if isinstance(seq, dict):
-        return seq[name]
-    return getattr(seq, name)
-
-
-def _sequence_to_sample(seq: Any, label: str) -> dict[str, Any]:
-    """A ``Sequence`` record -> the plain dict a training step consumes (checked)."""
-    name = str(_seq_field(seq, "name"))
-    audio = np.array(_seq_field(seq, "audio"), dtype=np.float32).reshape(-1)  # copies: writable, not mmap
-    template = np.array(_seq_field(seq, "template"), dtype=np.float32)
-    vertices = np.array(_seq_field(seq, "vertices"), dtype=np.float32)
-    faces = _seq_field(seq, "faces")
-    faces = None if faces is None else np.asarray(faces, dtype=np.int64)
-    if template.ndim != 2 or template.shape[1] != 3:
-        raise DataError(f"{label}/{name}: template must be (V, 3), got {template.shape}")
-    if vertices.ndim != 3 or vertices.shape[1:] != template.shape:
-        raise DataError(f"{label}/{name}: vertices {vertices.shape} do not match the template {template.shape}")
-    if vertices.shape[0] < 1:
-        raise DataError(f"{label}/{name}: the sequence has no frames")
-    if not (np.isfinite(vertices).all() and np.isfinite(template).all()):
-        raise DataError(f"{label}/{name}: NaN or infinite vertex positions")
-    if audio.size == 0 or not np.isfinite(audio).all():
-        raise DataError(f"{label}/{name}: empty audio or NaN/inf samples")
-    return {
-        "name": name,
-        "dataset": label,
-        "subject": str(_seq_field(seq, "subject")),
-        "topology": str(_seq_field(seq, "topology")),
-        "fps": float(_seq_field(seq, "fps")),
-        "audio": audio,
-        "template": template,
-        "faces": faces,
-        "vertices": vertices,
-    }
-
-
-class _SequenceDataset(torch.utils.data.Dataset):
-    """Reads sequences in DataLoader workers; a bad sequence becomes a skip record, not a crash."""
-
-    def __init__(self, split: SplitData, order: Sequence[int]) -> None:
-        self.split = split
-        self.order = list(order)
-
-    def __len__(self) -> int:
-        return len(self.order)
-
-    def __getitem__(self, i: int) -> dict[str, Any]:
-        idx = self.order[i]
-        label = self.split.datasets[idx] if self.split.datasets else "data"
-        try:
-            item = self.split.items[idx]
-            if isinstance(item, _LazyItem):
-                item = item.load()
-            sample = _sequence_to_sample(item, label)
-        except ScanTalkError as exc:
-            return {"skip": str(exc), "index": idx, "dataset": label, "name": _item_name(self.split.items[idx], idx)}
-        sample["index"] = idx
-        return sample
-
-
-class _LazyItem:
-    """Position ``index`` of a lazy dataset; ``load()`` reads the Sequence (in a worker)."""
-
-    __slots__ = ("dataset", "index")
-
-    def __init__(self, dataset: Any, index: int) -> None:
-        self.dataset = dataset
-        self.index = index
-
-    def load(self) -> Any:
-        return self.dataset[self.index]
-
-
-def _item_name(item: Any, idx: int) -> str:
-    """A sequence's name for messages, without loading it."""
-    if isinstance(item, _LazyItem):
-        try:
-            return str(item.dataset.names[item.index])
-        except (AttributeError, IndexError, TypeError):
-            return f"#{item.index}"
-    name = getattr(item, "name", None)
-    return str(name) if name is not None else f"#{idx}"
-
-
-def _identity(item: Any) -> Any:
-    """The DataLoader's collate function: one sequence per step, no batching."""
-    return item
-
-
-def load_dataset_splits(spec: DatasetSpec, max_sequences: int = 0) -> dict[str, Any]:
-    """The train / val / test sequences of one configured dataset (lazy subsets).
-
-    Opens the dataset with :func:`scantalk.data.datasets.open_dataset` and splits it with
-    :mod:`scantalk.data.splits` (``spec.split`` empty = the dataset's default protocol;
-    ``all`` = every sequence in train).
-
-    Returns:
-        ``{"train": ds, "val": ds, "test": ds}``: indexable datasets whose ``[i]`` loads a
-        ``Sequence`` (and raises DataError naming the file on bad data); ``val`` / ``test``
-        may be empty.
-
-    Raises:
-        DataError: a missing or inconsistent dataset, or an unknown protocol.
-    """
-    from scantalk.data.datasets import open_dataset
-    from scantalk.data.splits import select_split_or_empty
-
-    kwargs = dict(spec.options)
-    if spec.name:
-        kwargs["name"] = spec.name
-    ds = open_dataset(spec.root, None if spec.kind == "auto" else spec.kind, check=spec.check, **kwargs)
-    if spec.split == "all":
-        out: dict[str, Any] = {"train": ds, "val": ds.subset([]), "test": ds.subset([])}
-    else:
-        protocol = spec.split or None
-        out = {k: select_split_or_empty(ds, k, protocol) for k in ("train", "val", "test")}
-    if max_sequences > 0:
-        out = {k: (v.subset(v.names[:max_sequences]) if len(v) > max_sequences else v) for k, v in out.items()}
-    return out
-
-
-# ----------------------------------------------------------------------------------------------
-# the trained module (what DDP wraps)
-
-
-class StepModule(torch.nn.Module):
-    """One training forward: neutral mesh + audio (or frozen features) -> vertices (T, V, 3).
-
-    Wrapping this module (rather than calling the model's pieces directly) keeps DDP's
-    gradient synchronisation working in every mode. ``frame_chunk > 0`` decodes the frames
-    in chunks under activation checkpointing (same result, bounded activation memory).
-    """
-
-    def __init__(self, model: torch.nn.Module, frame_chunk: int = 0) -> None:
-        super().__init__()
-        self.model = model
-        self.frame_chunk = int(frame_chunk)
-
-    def forward(
-        self,
-        template: torch.Tensor,
-        ops: Any,
-        num_frames: int,
-        waveform: torch.Tensor | None = None,
-        features: torch.Tensor | None = None,
-        frame_window: tuple[int, int] | None = None,
-    ) -> torch.Tensor:
-        """``template`` (V, 3), ``waveform`` (N,) or ``features`` (T, D) -> vertices (T, V, 3).
-
-        ``frame_window = (a, b)`` decodes only frames a..b-1 (after the temporal module has
-        seen every frame) and returns (b - a, V, 3).
-        """
-        model = self.model
-        if features is not None:
-            latent = model.audio_latent_from_features(features.unsqueeze(0))[0]
-        else:
-            latent = model.encode_audio(waveform.unsqueeze(0), num_frames)[0]
-        if frame_window is not None:
-            latent = latent[frame_window[0] : frame_window[1]]
-        geometry = model.encode_mesh(template, ops)
-        if self.frame_chunk and latent.shape[0] > self.frame_chunk and torch.is_grad_enabled():
-            from torch.utils.checkpoint import checkpoint
-
-            pieces = []
-            for s in range(0, latent.shape[0], self.frame_chunk):
-                pieces.append(
-                    checkpoint(model.decode, geometry, latent[s : s + self.frame_chunk], ops, use_reentrant=False)
-                )
-            displacement = torch.cat(pieces, dim=0)
-        else:
-            displacement = model.decode(geometry, latent, ops)
-        return template.unsqueeze(0) + displacement
 
 
 # ----------------------------------------------------------------------------------------------
@@ -400,13 +154,11 @@ class Trainer:
         self.out_dir = Path(out_dir)
         self.resume = resume
         self._given_splits = splits
-        self._given_masks = masks or {}
+        self.masks = DatasetMasks(cfg.data.datasets, masks)
         self.step_callback = step_callback
         self.info = DistInfo()
         self.device = torch.device("cpu")
         self._ops: dict[str, Any] = {}
-        self._masks: dict[str, tuple[np.ndarray | None, np.ndarray | None]] = {}
-        self._auto_masks: dict[str, tuple[np.ndarray | None, np.ndarray | None]] = {}
         self.epoch = 0
         self.pos_in_epoch = 0  # sequences of the current epoch already trained (this rank)
         self.step = 0  # optimiser steps
@@ -415,10 +167,9 @@ class Trainer:
         self.history: list[dict[str, Any]] = []
         self.skipped: list[str] = []
         self.shard_log: list[list[str]] = []
-        self._epoch_sums: dict[str, float] = {}
-        self._epoch_count = 0
-        self._tb: Any = None
-        self._csv_path = self.out_dir / "log.csv"
+        self.epoch_sums: dict[str, float] = {}
+        self.epoch_count = 0
+        self.log = RunLog(self.out_dir / "log.csv", enabled=False)
 
     # ---------------------------------------------------------------- setup
 
@@ -427,11 +178,7 @@ class Trainer:
         return self.out_dir / "checkpoints"
 
     def _build_model(self) -> torch.nn.Module:
-        from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
-
         if self.cfg.init_from:
-            from scantalk.nn.checkpoint import load_model
-
             model = load_model(self.cfg.init_from)
         else:
             try:
@@ -457,7 +204,7 @@ class Trainer:
             splits = load_dataset_splits(spec, self.cfg.data.max_sequences)
             for k in ("train", "val"):
                 part = splits[k]
-                out[k].items = list(out[k].items) + [_LazyItem(part, i) for i in range(len(part))]
+                out[k].items = list(out[k].items) + [LazyItem(part, i) for i in range(len(part))]
                 out[k].datasets += [spec.label] * len(part)
             if self.info.is_main:
                 log.info("%s: %d train, %d val sequences (%s)", spec.label, len(splits["train"]), len(splits["val"]), spec.root)
@@ -466,66 +213,12 @@ class Trainer:
             raise DataError(f"the training split is empty for {names}: check the roots and the split protocol")
         return out
 
-    def _dataset_masks(self, label: str) -> tuple[np.ndarray | None, np.ndarray | None]:
-        if label in self._given_masks:
-            return self._given_masks[label]
-        if label in self._masks:
-            return self._masks[label]
-        spec = next((d for d in self.cfg.data.datasets if d.label == label), None)
-        lip = upper = None
-        if spec is not None:
-            from scantalk.geometry.regions import find_dataset_masks, read_vertex_mask
-
-            lip_path, upper_path = spec.lip_mask or None, spec.upper_mask or None
-            if lip_path is None or upper_path is None:
-                found_lip, found_upper = find_dataset_masks(spec.root, spec.kind)
-                lip_path = lip_path or found_lip
-                upper_path = upper_path or found_upper
-            lip = read_vertex_mask(lip_path) if lip_path else None
-            upper = read_vertex_mask(upper_path) if upper_path else None
-            if self.info.is_main and (lip_path or upper_path):
-                log.info("%s: lip mask %s, upper-face mask %s", label, lip_path or "(derived)", upper_path or "(derived)")
-        self._masks[label] = (lip, upper)
-        return self._masks[label]
-
-    def _masks_for(self, sample: dict[str, Any]) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Lip and upper-face vertex ids of a sample's topology (configured or derived)."""
-        lip, upper = self._dataset_masks(sample["dataset"])
-        V = sample["template"].shape[0]
-        for arr, what in ((lip, "lip_mask"), (upper, "upper_mask")):
-            if arr is not None and arr.size and int(arr.max()) >= V:
-                raise DataError(
-                    f"{sample['dataset']}: {what} has vertex id {int(arr.max())} but the sequence "
-                    f"{sample['name']} has only {V} vertices (wrong mask file for this topology?)"
-                )
-        if lip is not None and upper is not None:
-            return lip, upper
-        key = f"{sample['dataset']}/{sample['topology']}/{V}"
-        if key not in self._auto_masks:
-            auto: tuple[np.ndarray | None, np.ndarray | None] = (None, None)
-            if sample["faces"] is not None:
-                try:
-                    from scantalk.geometry.regions import lip_and_upper_regions
-
-                    a_lip, a_up = lip_and_upper_regions(sample["template"].astype(np.float64), sample["faces"])
-                    auto = (np.asarray(a_lip, dtype=np.int64), np.asarray(a_up, dtype=np.int64))
-                    if self.info.is_main:
-                        log.info("%s: no mask file given; lip/upper-face regions derived automatically", key)
-                except (ImportError, ScanTalkError, ValueError) as exc:
-                    log.warning("%s: cannot derive lip/upper-face regions (%s): LVE/FDD skipped", key, exc)
-            self._auto_masks[key] = auto
-        a_lip, a_up = self._auto_masks[key]
-        return (lip if lip is not None else a_lip), (upper if upper is not None else a_up)
-
     def operators_for(self, sample: dict[str, Any]) -> Any:
         """Torch operators of a sample's neutral mesh, computed once per neutral (cached)."""
         template, faces = sample["template"], sample["faces"]
-        key = f"{sample['topology']}:{_array_sha(template, faces if faces is not None else np.zeros(0))}"
+        key = f"{sample['topology']}:{array_sha(template, faces if faces is not None else np.zeros(0))}"
         ops = self._ops.get(key)
         if ops is None:
-            from scantalk.geometry.cache import get_operators
-            from scantalk.nn.diffusion_net import TorchOperators
-
             mc = self.model.config
             surf = get_operators(
                 template.astype(np.float64),
@@ -539,192 +232,14 @@ class Trainer:
             self._ops[key] = ops
         return ops
 
-    # ---------------------------------------------------------------- logging
-
-    def _log_rows(self, rows: list[dict[str, Any]]) -> None:
-        if not self.info.is_main or not rows:
-            return
-        new = not self._csv_path.exists()
-        self._csv_path.parent.mkdir(parents=True, exist_ok=True)
-        with self._csv_path.open("a", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=["time", "epoch", "step", "split", "dataset", "sequence", "key", "value"])
-            if new:
-                w.writeheader()
-            for r in rows:
-                w.writerow(r)
-        if self._tb is not None:
-            for r in rows:
-                tag = f"{r['split']}/{r['key']}" if not r["dataset"] else f"{r['split']}/{r['dataset']}/{r['key']}"
-                self._tb.add_scalar(tag, float(r["value"]), int(r["step"]))
-
     def _rows(self, split: str, values: dict[str, float], *, dataset: str = "", sequence: str = "") -> list[dict[str, Any]]:
-        now = f"{time.time():.3f}"
-        return [
-            {"time": now, "epoch": self.epoch, "step": self.step, "split": split, "dataset": dataset,
-             "sequence": sequence, "key": k, "value": repr(float(v))}
-            for k, v in values.items()
-        ]
-
-    def _truncate_log(self) -> None:
-        """On resume, drop log rows written after the checkpoint (they will be redone)."""
-        if not self.info.is_main or not self._csv_path.exists():
-            return
-        with self._csv_path.open("r", newline="", encoding="utf-8") as fh:
-            rows = list(csv.DictReader(fh))
-        def keep_row(r: dict[str, str]) -> bool:
-            if int(r["step"]) > self.step:
-                return False
-            return r["split"] == "train" or int(r["epoch"]) <= self.epoch
-
-        keep = [r for r in rows if keep_row(r)]
-        if len(keep) == len(rows):
-            return
-        fields = ["time", "epoch", "step", "split", "dataset", "sequence", "key", "value"]
-        tmp = self._csv_path.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="", encoding="utf-8") as fh:
-            w = csv.DictWriter(fh, fieldnames=fields)
-            w.writeheader()
-            w.writerows(keep)
-        os.replace(tmp, self._csv_path)
-
-    # ---------------------------------------------------------------- checkpoints
-
-    def _state_payload(self) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
-        tensors: dict[str, torch.Tensor] = {}
-        scalars: dict[str, Any] = {}
-        opt = self.optimizer.state_dict()
-        for pid, st in opt["state"].items():
-            for k, v in st.items():
-                if isinstance(v, torch.Tensor):
-                    tensors[f"optimizer.state.{pid}.{k}"] = v.detach().cpu().contiguous()
-                else:
-                    scalars.setdefault(str(pid), {})[k] = v
-        tensors["rng.torch"] = torch.get_rng_state()
-        if torch.cuda.is_available():
-            for i, s in enumerate(torch.cuda.get_rng_state_all()):
-                tensors[f"rng.cuda.{i}"] = s
-        np_state = np.random.get_state()
-        meta = {
-            "format": "scantalk-trainer-state",
-            "version": TRAINER_STATE_VERSION,
-            "epoch": self.epoch,
-            "pos_in_epoch": self.pos_in_epoch,
-            "step": self.step,
-            "micro_step": self.micro_step,
-            "world_size": self.info.world_size,
-            "best_metric": self.best_metric,
-            "best_metric_name": self.cfg.train.best_metric,
-            "history": self.history,
-            "skipped": self.skipped,
-            "epoch_sums": self._epoch_sums,
-            "epoch_count": self._epoch_count,
-            "optimizer": {"param_groups": opt["param_groups"], "scalars": scalars},
-            "rng": {
-                "python": _py_rng_to_json(random.getstate()),
-                "numpy": [np_state[0], np_state[1].tolist(), int(np_state[2]), int(np_state[3]), float(np_state[4])],
-            },
-            "config_sha256": hashlib.sha256(json.dumps(config_to_dict(self.cfg), sort_keys=True).encode()).hexdigest(),
-            "saved_at": time.time(),
-        }
-        return tensors, meta
-
-    def _write_checkpoint(self, name: str, *, with_state: bool) -> Path:
-        """Write ``checkpoints/<name>`` atomically (rank 0)."""
-        from scantalk.nn.checkpoint import save_checkpoint
-
-        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
-        target = self.ckpt_dir / name
-        tmp = Path(tempfile.mkdtemp(prefix=f".{name}.tmp-", dir=self.ckpt_dir))
-        try:
-            save_checkpoint(self.model, tmp, None, extra={"training": self._provenance(name)})
-            tensors, meta = self._state_payload()
-            if with_state:
-                save_file(tensors, str(tmp / "trainer_state.safetensors"))
-            else:
-                meta = {k: meta[k] for k in ("format", "version", "epoch", "step", "best_metric", "best_metric_name", "config_sha256", "saved_at")}
-            _atomic_write_text(tmp / "trainer_state.json", json.dumps(meta, indent=1))
-            _swap_in_directory(tmp, target)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-        return target
+        return RunLog.rows(split, values, epoch=self.epoch, step=self.step, dataset=dataset, sequence=sequence)
 
     def save_last(self) -> None:
         """Write the resumable ``last`` checkpoint (rank 0; all ranks synchronise)."""
         if self.info.is_main:
-            self._write_checkpoint("last", with_state=True)
+            write_checkpoint(self, "last", with_state=True)
         barrier(self.info)
-
-    def _provenance(self, which: str) -> dict[str, Any]:
-        """Training facts stored in the checkpoint's config.json (``extra.training``)."""
-        return {
-            "checkpoint": which,
-            "epoch": self.epoch,
-            "step": self.step,
-            "datasets": [{"name": d.label, "kind": d.kind, "split": d.split or "default"} for d in self.cfg.data.datasets],
-            "best_metric": self.best_metric,
-            "best_metric_name": self.cfg.train.best_metric,
-            "frozen_encoder": self.cfg.train.frozen_encoder,
-            "loss": dataclasses.asdict(self.cfg.loss),
-            "world_size": self.info.world_size,
-        }
-
-    def _load_last(self) -> bool:
-        path = _existing_checkpoint(self.ckpt_dir / "last")
-        if path is None:
-            return False
-        try:
-            meta = json.loads((path / "trainer_state.json").read_text(encoding="utf-8"))
-            tensors = load_file(str(path / "trainer_state.safetensors"))
-            weights = load_file(str(path / "model.safetensors"))
-        except (OSError, ValueError, json.JSONDecodeError, RuntimeError) as exc:
-            raise CheckpointError(f"{path}: the last checkpoint cannot be read ({exc}); remove it or start without --resume") from exc
-        if meta.get("format") != "scantalk-trainer-state":
-            raise CheckpointError(f"{path / 'trainer_state.json'}: not a scantalk trainer state")
-        if int(meta.get("world_size", 1)) != self.info.world_size:
-            raise CheckpointError(
-                f"{path}: saved by a run with {meta.get('world_size')} processes, resuming with "
-                f"{self.info.world_size}: resume with the same number of processes"
-            )
-        cfg_sha = hashlib.sha256(json.dumps(config_to_dict(self.cfg), sort_keys=True).encode()).hexdigest()
-        if meta.get("config_sha256") != cfg_sha and self.info.is_main:
-            log.warning("%s: the config changed since this checkpoint was written; resuming anyway", path)
-        try:
-            self.model.load_state_dict(weights, strict=True)
-        except RuntimeError as exc:
-            raise CheckpointError(f"{path / 'model.safetensors'}: does not match the configured model: {exc}") from exc
-        state: dict[int, dict[str, Any]] = {}
-        for k, v in tensors.items():
-            if k.startswith("optimizer.state."):
-                _, _, pid, name = k.split(".", 3)
-                state.setdefault(int(pid), {})[name] = v
-        for pid, sc in meta["optimizer"]["scalars"].items():
-            state.setdefault(int(pid), {}).update(sc)
-        groups = meta["optimizer"]["param_groups"]
-        for g in groups:
-            if "betas" in g:
-                g["betas"] = tuple(g["betas"])
-        self.optimizer.load_state_dict({"state": state, "param_groups": groups})
-        self.epoch = int(meta["epoch"])
-        self.pos_in_epoch = int(meta["pos_in_epoch"])
-        self.step = int(meta["step"])
-        self.micro_step = int(meta["micro_step"])
-        self.best_metric = meta.get("best_metric")
-        self.history = list(meta.get("history", []))
-        self.skipped = list(meta.get("skipped", []))
-        self._epoch_sums = {k: float(v) for k, v in dict(meta.get("epoch_sums", {})).items()}
-        self._epoch_count = int(meta.get("epoch_count", 0))
-        torch.set_rng_state(tensors["rng.torch"])
-        if torch.cuda.is_available():
-            cuda = [tensors[k] for k in sorted(tensors) if k.startswith("rng.cuda.")]
-            if len(cuda) == torch.cuda.device_count():
-                torch.cuda.set_rng_state_all(cuda)
-        random.setstate(_py_rng_from_json(meta["rng"]["python"]))
-        n = meta["rng"]["numpy"]
-        np.random.set_state((n[0], np.asarray(n[1], dtype=np.uint32), n[2], n[3], n[4]))
-        if self.info.is_main:
-            log.info("resumed from %s: epoch %d, %d sequences into it, step %d", path, self.epoch, self.pos_in_epoch, self.step)
-        return True
 
     # ---------------------------------------------------------------- steps
 
@@ -746,25 +261,13 @@ class Trainer:
     def _loss(self, pred: torch.Tensor, target: torch.Tensor, sample: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         lip = None
         if self.cfg.loss.lip > 0:
-            lip_np, _ = self._masks_for(sample)
+            lip_np, _ = self.masks.for_sample(sample)
             lip = None if lip_np is None else torch.as_tensor(lip_np, dtype=torch.long, device=pred.device)
         T = min(pred.shape[0], target.shape[0])
         return scantalk_loss(pred[:T], target[:T], self.cfg.loss, lip)
 
     def _loader(self, split: SplitData, order: Sequence[int], epoch: int) -> torch.utils.data.DataLoader:
-        nw = self.cfg.data.num_workers
-        g = torch.Generator()
-        g.manual_seed(self.cfg.train.seed * 1000 + epoch)
-        return torch.utils.data.DataLoader(
-            _SequenceDataset(split, order),
-            batch_size=None,
-            shuffle=False,
-            num_workers=nw,
-            collate_fn=_identity,
-            generator=g,
-            persistent_workers=False,
-            prefetch_factor=2 if nw > 0 else None,
-        )
+        return make_loader(split, order, seed=self.cfg.train.seed * 1000 + epoch, num_workers=self.cfg.data.num_workers)
 
     def _train_epoch(self, splits: dict[str, SplitData], feature_cache: Any) -> dict[str, float]:
         cfg = self.cfg
@@ -778,13 +281,11 @@ class Trainer:
         self.train_module.train()
         # partial sums of this epoch (restored on resume, so the epoch mean is exact)
         if start == 0:
-            self._epoch_sums, self._epoch_count = {}, 0
-        sums = self._epoch_sums
+            self.epoch_sums, self.epoch_count = {}, 0
+        sums = self.epoch_sums
         last_good: dict[str, Any] | None = None
         bar = None
         if cfg.train.progress and self.info.is_main:
-            from tqdm.auto import tqdm
-
             bar = tqdm(total=len(order), initial=start, desc=f"epoch {self.epoch + 1}/{cfg.train.epochs}", unit="seq", leave=False)
         pending = 0  # micro-steps whose gradients wait for the next optimiser step
         for sample in loader:
@@ -811,7 +312,7 @@ class Trainer:
             else:
                 last_good = sample
                 self.shard_log[-1].append(f"{sample['dataset']}/{sample['name']}")
-            seed_everything(_step_seed(cfg.train.seed, self.info.rank, self.micro_step))
+            seed_everything(step_seed(cfg.train.seed, self.info.rank, self.micro_step))
             batch = self._prepare(sample, feature_cache)
             k = cfg.train.decode_frames
             n_frames = min(batch["inputs"]["num_frames"], batch["target"].shape[0])
@@ -828,7 +329,7 @@ class Trainer:
             if weight > 0:
                 for k, v in parts.items():
                     sums[k] = sums.get(k, 0.0) + v
-                self._epoch_count += 1
+                self.epoch_count += 1
             self.pos_in_epoch += 1
             self.micro_step += 1
             if bar is not None:
@@ -838,13 +339,13 @@ class Trainer:
                 pending = 0
                 gnorm = self._optimizer_step()
                 if weight > 0:
-                    self._log_rows(self._rows("train", {**parts, "grad_norm": gnorm, "lr": cfg.optim.lr},
+                    self.log.write(self._rows("train", {**parts, "grad_norm": gnorm, "lr": cfg.optim.lr},
                                               dataset=sample["dataset"], sequence=sample["name"]))
                 self._after_step()
         if bar is not None:
             bar.close()
-        mean = {k: v / max(self._epoch_count, 1) for k, v in sums.items()}
-        mean["sequences"] = float(self._epoch_count)
+        mean = {k: v / max(self.epoch_count, 1) for k, v in sums.items()}
+        mean["sequences"] = float(self.epoch_count)
         return all_reduce_mean(mean, self.info, self.device)
 
     def _optimizer_step(self) -> float:
@@ -909,7 +410,7 @@ class Trainer:
         out = {f"val_{k}": v / max(n, 1) for k, v in sums.items()}
         lves, mves = [], []
         for label, d in per_ds.items():
-            masks = [self._masks_for(smp) for smp in d["samples"]]
+            masks = [self.masks.for_sample(smp) for smp in d["samples"]]
             metrics = self._metrics(d, masks)
             for k, v in metrics.items():
                 out[f"{label}/{k}"] = v
@@ -930,8 +431,6 @@ class Trainer:
 
     def _metrics(self, d: dict[str, list[Any]], masks: list[tuple[np.ndarray | None, np.ndarray | None]]) -> dict[str, float]:
         """LVE / MVE / FDD of one dataset's validation predictions (MVE only without masks)."""
-        from scantalk.evaluate.metrics import compute_metrics
-
         if any(lip is None or upper is None for lip, upper in masks):
             # MVE needs no mask: mean L2 error over vertices and frames, as compute_metrics.
             errs = []
@@ -955,8 +454,7 @@ class Trainer:
         try:
             return self._fit()
         finally:
-            if self._tb is not None:
-                self._tb.close()
+            self.log.close()
             shutdown_distributed(self.info)
 
     def _fit(self) -> TrainResult:
@@ -967,8 +465,6 @@ class Trainer:
         self.model = self._build_model().to(self.device)
         feature_cache = None
         if cfg.train.frozen_encoder:
-            from scantalk.train.features import FeatureCache
-
             enc = self._audio_encoder(self.model)
             enc.requires_grad_(False)
             enc_cfg = getattr(enc, "audio_config", None)
@@ -982,10 +478,10 @@ class Trainer:
         )
         resumed = False
         if self.resume:
-            resumed = self._load_last()
+            resumed = load_last(self)
             if not resumed and self.info.is_main:
                 log.warning("--resume: no checkpoint in %s; starting from scratch", self.ckpt_dir)
-        elif _existing_checkpoint(self.ckpt_dir / "last") is not None:
+        elif existing_checkpoint(self.ckpt_dir / "last") is not None:
             raise ConfigError(
                 f"{self.out_dir} already holds a training run: continue it with --resume, or choose another --out"
             )
@@ -994,20 +490,13 @@ class Trainer:
         if self.info.is_main:
             self.out_dir.mkdir(parents=True, exist_ok=True)
             if self.ckpt_dir.is_dir():  # leftovers of a save interrupted by a kill
-                for stale in self.ckpt_dir.glob(".*.tmp-*"):
+                for stale in self.ckpt_dir.glob(".*.tmp"):
                     shutil.rmtree(stale, ignore_errors=True)
-            _atomic_write_text(self.out_dir / "train_config.json", json.dumps(config_to_dict(cfg), indent=1))
-            if resumed:
-                self._truncate_log()
-            elif self._csv_path.exists():  # a run that crashed before its first checkpoint: start afresh
-                os.replace(self._csv_path, self._csv_path.with_suffix(".csv.prev"))
-            if cfg.train.tensorboard:
-                try:
-                    from torch.utils.tensorboard import SummaryWriter
-
-                    self._tb = SummaryWriter(str(self.out_dir / "tensorboard"))
-                except ImportError:
-                    self._tb = None
+            atomic_write_text(self.out_dir / "train_config.json", json.dumps(config_to_dict(cfg), indent=1), fsync=True)
+        self.log.enabled = self.info.is_main
+        self.masks.verbose = self.info.is_main
+        self.log.start(resumed=resumed, epoch=self.epoch, step=self.step,
+                       tensorboard_dir=self.out_dir / "tensorboard" if cfg.train.tensorboard else None)
         splits = self._load_splits()
         if "val" not in splits:
             splits["val"] = SplitData([], [])
@@ -1023,12 +512,12 @@ class Trainer:
                                           **{f"train_{k}": v for k, v in train_stats.items()}}
                 self.epoch += 1
                 self.pos_in_epoch = 0
-                self._log_rows(self._rows("train_epoch", {k: v for k, v in record.items() if k not in ("epoch", "step")}))
+                self.log.write(self._rows("train_epoch", {k: v for k, v in record.items() if k not in ("epoch", "step")}))
                 if cfg.train.val_every and self.epoch % cfg.train.val_every == 0 and splits["val"].items:
                     val = self.validate(splits["val"], feature_cache)
                     record.update(val)
                     if self.info.is_main and val:
-                        self._log_rows(self._rows("val", val))
+                        self.log.write(self._rows("val", val))
                         self._maybe_save_best(val)
                     barrier(self.info)
                 self.history.append(record)
@@ -1055,10 +544,11 @@ class Trainer:
         )
         rank_dir = self.out_dir / "ranks"
         rank_dir.mkdir(parents=True, exist_ok=True)
-        _atomic_write_text(
+        atomic_write_text(
             rank_dir / f"rank{self.info.rank}.json",
             json.dumps({"rank": self.info.rank, "world_size": self.info.world_size, "step": self.step,
                         "state_dict_sha256": state_dict_sha256(self.model), "sequences_per_epoch": self.shard_log}, indent=1),
+            fsync=True,
         )
         if self.info.is_main:
             summary = {
@@ -1069,7 +559,7 @@ class Trainer:
                 "skipped": self.skipped, "history": self.history,
                 "world_size": self.info.world_size,
             }
-            _atomic_write_text(self.out_dir / "summary.json", json.dumps(summary, indent=1, default=float))
+            atomic_write_text(self.out_dir / "summary.json", json.dumps(summary, indent=1, default=float), fsync=True)
         return result
 
     def _maybe_save_best(self, val: dict[str, float]) -> None:
@@ -1081,27 +571,7 @@ class Trainer:
             return
         if self.best_metric is None or value < self.best_metric:
             self.best_metric = float(value)
-            self._write_checkpoint("best", with_state=False)
-
-
-def state_dict_sha256(model: torch.nn.Module) -> str:
-    """SHA-256 of every tensor of ``model.state_dict()`` (names, shapes, bytes), sorted by name."""
-    h = hashlib.sha256()
-    for name, t in sorted(model.state_dict().items()):
-        t = t.detach().cpu().contiguous()
-        h.update(name.encode() + str(tuple(t.shape)).encode() + str(t.dtype).encode())
-        if t.numel():
-            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-    return h.hexdigest()
-
-
-def _py_rng_to_json(state: tuple[Any, ...]) -> list[Any]:
-    version, internal, gauss = state
-    return [version, list(internal), gauss]
-
-
-def _py_rng_from_json(data: list[Any]) -> tuple[Any, ...]:
-    return (data[0], tuple(data[1]), data[2])
+            write_checkpoint(self, "best", with_state=False)
 
 
 def train(
