@@ -9,6 +9,7 @@ import torch
 
 from scantalk.errors import ConfigError, MeshError, OperatorError
 from scantalk.nn import diffusion_net as dn
+from scantalk.nn.diffusion_net import fused, reference
 from scantalk.nn.diffusion_net import DIFFUSION_TIME_MIN, DiffusionNet, TorchOperators
 from tests.nn._nn_helpers import flame_ops_from_npz, sphere_ops, sphere_surface
 
@@ -96,6 +97,28 @@ def test_forward_broadcast_equals_concatenated_input(row_tile, monkeypatch):
     assert (net(swapped, ops) - ref).abs().max() > 1e-3
 
 
+@pytest.mark.parametrize("dropout", [False, True])
+def test_fused_network_equals_the_reference_layers(dropout):
+    """The batched, fused network computes the readable per-frame reference (same parameters), both paths."""
+    ops = sphere_ops()
+    ref = _randomized(reference.DiffusionNet(6, 3, width=8, n_block=3, mlp_hidden=(8, 8), dropout=dropout), seed=3)
+    net = DiffusionNet(6, 3, width=8, n_block=3, mlp_hidden=(8, 8), dropout=dropout)
+    net.load_state_dict(ref.state_dict(), strict=True)
+    ref.eval()
+    net.eval()
+    v = ops.num_vertices
+    x = torch.randn(5, v, 6)
+    per_vertex, per_frame = torch.randn(v, 4), torch.randn(5, 2)
+    want = torch.stack([ref(x[i], ops) for i in range(5)]).detach()
+    want_b = torch.stack([ref(torch.cat([per_vertex, per_frame[i].expand(v, 2)], -1), ops) for i in range(5)]).detach()
+    with torch.no_grad():
+        fast = net(x, ops, frame_chunk=2)
+        broadcast = net.forward_broadcast(per_vertex, per_frame, ops)
+    _close(fast, want)
+    _close(net(x, ops, frame_chunk=3).detach(), want)  # autograd path
+    _close(broadcast, want_b)
+
+
 def test_diffusion_matches_dense_formula_float64():
     v_, f_, surf = sphere_surface()
     ops = TorchOperators.from_surface(surf, dtype=torch.float64)
@@ -135,7 +158,7 @@ def test_heat_coefficients_never_denormal():
 
 def test_projected_clamp_gradient_rule():
     t = torch.tensor([-1.0, 0.5, -2.0], requires_grad=True)
-    y = dn._ClampMinProjected.apply(t, 1e-8)
+    y = reference.ClampMinProjected.apply(t, 1e-8)
     assert torch.equal(y.detach(), torch.tensor([1e-8, 0.5, 1e-8]))
     (y * torch.tensor([1.0, 1.0, -1.0])).sum().backward()
     # index 0 wants to decrease (grad > 0): blocked; index 2 wants to increase: passes
@@ -203,13 +226,13 @@ def test_memory_is_per_chunk_not_per_sequence(monkeypatch):
     ops = sphere_ops()
     net = _randomized(DiffusionNet(8, 3, width=8, n_block=2))
     sizes: list[int] = []
-    orig = dn._Workspace.get
+    orig = fused.Workspace.get
 
     def spy(self, name, shape):
         sizes.append(int(np.prod(shape)))
         return orig(self, name, shape)
 
-    monkeypatch.setattr(dn._Workspace, "get", spy)
+    monkeypatch.setattr(fused.Workspace, "get", spy)
     peaks = {}
     for t in (8, 40):
         sizes.clear()

@@ -1,11 +1,5 @@
-"""DiffusionNet with sparse operators, batched over frames.
-
-The network is the one of Sharp et al. (DiffusionNet, 2022) as ScanTalk uses it: spectral
-diffusion with a learned time per channel, rotation-aware spatial-gradient features, a per-vertex
-MLP and a residual connection in every block, a first and a last linear layer. Parameter names
-are exactly those of the reference implementation (``first_lin``, ``last_lin``,
-``block_{i}.diffusion.diffusion_time``, ``block_{i}.gradient_features.A_re/A_im``,
-``block_{i}.mlp.miniMLP_mlp_layer_00{0,1,2}``), so published weights load unchanged.
+"""The DiffusionNet the model runs: :mod:`~scantalk.nn.diffusion_net.reference`'s network (same parameters,
+same function) batched over frames, with fused kernels.
 
 Batching: a batch (B, V, C) shares ONE set of operators (ScanTalk runs all T frames of a sequence
 on one neutral mesh). Inside the network the batch is folded into the channels, i.e. activations
@@ -15,50 +9,32 @@ are kept as (V, b, C) so that every block does one dense (k, V) x (V, b*C) GEMM,
 (default 16) so that the working set stays in cache; the cost per frame is constant in T and
 linear in V. No operator is ever densified.
 
-Units: the operators are in the mesh's units (metres in the VOCA frame); diffusion times are in
-unit^2.
+Two code paths compute the same function: an autograd-friendly one (training, traces) and an
+inference one (no autograd) that writes into reused buffers (:class:`Workspace`) and runs the
+per-vertex part over vertex tiles that stay in the L2 cache. :meth:`DiffusionNet.forward_broadcast`
+runs the decoder on concat(geometry[v], audio[t]) without building that input.
 """
 
 from __future__ import annotations
 
-import warnings
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-import scipy.sparse as sp
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint as _activation_checkpoint
 
 from scantalk.errors import ConfigError, MeshError, OperatorError
+from scantalk.nn.diffusion_net import reference
+from scantalk.nn.diffusion_net.operators import StackedGradient, TorchOperators
+from scantalk.nn.diffusion_net.reference import heat_coefficients
 
-__all__ = [
-    "DIFFUSION_TIME_MIN",
-    "HEAT_COEF_CUTOFF",
-    "heat_coefficients",
-    "DiffusionNet",
-    "DiffusionNetBlock",
-    "LearnedTimeDiffusion",
-    "MiniMLP",
-    "SpatialGradientFeatures",
-    "TorchOperators",
-]
-
-#: Lower bound of the learned diffusion times (unit^2), as in the reference.
-DIFFUSION_TIME_MIN = 1e-8
-
-SparseLike = Any  # scipy sparse matrix, torch sparse tensor, or (rows, cols, vals) COO triplets
-
-try:  # y += A @ X into a caller's buffer (scipy's compiled kernel behind csr @ dense); optional fast path
-    from scipy.sparse._sparsetools import csr_matvecs as _csr_matvecs
-except ImportError:  # pragma: no cover - older/newer scipy layouts
-    _csr_matvecs = None
+__all__ = ["DiffusionNet", "DiffusionNetBlock", "Workspace"]
 
 
-class _Workspace:
+class Workspace:
     """Reusable scratch buffers for the inference path (one per forward call).
 
     ``get(name, shape)`` returns a contiguous tensor of that shape, a view of a flat buffer that grows
@@ -78,356 +54,24 @@ class _Workspace:
         return buf[:n].view(shape)
 
 
-# ------------------------------------------------------------------------------------------------
-# operators
-# ------------------------------------------------------------------------------------------------
+def _complex_weights(gf: reference.SpatialGradientFeatures) -> tuple[torch.Tensor, torch.Tensor]:
+    """(wx, wy), each (C, 2C), with [Re | Im] = gx @ wx + gy @ wy (the two products of the reference in one)."""
+    w_re_t, w_im_t = gf.A_re.weight.t(), gf.A_im.weight.t()
+    return torch.cat([w_re_t, w_im_t], 1), torch.cat([-w_im_t, w_re_t], 1)
 
 
-def _to_scipy_csr(g: SparseLike, n: int, name: str) -> sp.csr_matrix:
-    """Any supported sparse description -> scipy CSR (n, n) float64, canonical (sorted, summed)."""
-    if isinstance(g, tuple) and len(g) == 3:
-        rows, cols, vals = (np.asarray(a) for a in g)
-        if not (rows.shape == cols.shape == vals.shape) or rows.ndim != 1:
-            raise OperatorError(f"{name}: COO triplets must be three 1-D arrays of equal length")
-        m = sp.coo_matrix((vals.astype(np.float64), (rows.astype(np.int64), cols.astype(np.int64))), shape=(n, n))
-    elif sp.issparse(g):
-        m = g
-    elif isinstance(g, torch.Tensor) and g.layout in (torch.sparse_coo, torch.sparse_csr):
-        c = g.detach().cpu().to_sparse_coo().coalesce()
-        idx = c.indices().numpy()
-        m = sp.coo_matrix((c.values().double().numpy(), (idx[0], idx[1])), shape=tuple(c.shape))
-    else:
-        raise OperatorError(
-            f"{name}: expected a scipy sparse matrix, a torch sparse tensor or (rows, cols, vals); "
-            f"got {type(g).__name__} (dense operators are not accepted: they would be V x V)"
-        )
-    if m.shape != (n, n):
-        raise OperatorError(f"{name}: shape {m.shape} does not match the {n} vertices of the mass vector")
-    m = sp.csr_matrix(m, dtype=np.float64)
-    m.sum_duplicates()
-    m.sort_indices()
-    if not np.all(np.isfinite(m.data)):
-        raise OperatorError(f"{name}: contains NaN or infinite values")
-    return m
+def _gradient_features(gx: torch.Tensor, gy: torch.Tensor, weights: tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+    """:class:`~reference.SpatialGradientFeatures` on (N, C) with two GEMMs and no concatenated input."""
+    c = gx.shape[1]
+    wx, wy = weights
+    both = torch.addmm(torch.mm(gx, wx), gy, wy)
+    s = gx * both[:, :c]
+    s.addcmul_(gy, both[:, c:])
+    return s.tanh_()
 
 
-def _csr_to_torch(m: sp.csr_matrix, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-    with warnings.catch_warnings():  # "sparse CSR support is in beta" / invariant-check notices
-        warnings.simplefilter("ignore", UserWarning)
-        return torch.sparse_csr_tensor(
-            torch.from_numpy(m.indptr.astype(np.int64)),
-            torch.from_numpy(m.indices.astype(np.int64)),
-            torch.from_numpy(m.data).to(dtype),
-            size=m.shape,
-            device=device,
-        )
-
-
-class TorchOperators:
-    """The DiffusionNet operators of one mesh, as torch tensors ready for the network.
-
-    Attributes:
-        mass: (V,) lumped vertex areas (unit^2).
-        evals: (k,) Laplace eigenvalues (1/unit^2), ascending.
-        evecs: (V, k) M-orthonormal eigenvectors (columns).
-        grad_x, grad_y: (V, V) torch sparse CSR, real and imaginary part of the tangent gradient
-            (1/unit). Never dense.
-        evecs_t_mass: (k, V) = (evecs * mass[:, None]).T, precomputed in float64 (projection matrix).
-
-    Construct with :meth:`from_surface` (a ``scantalk.geometry.operators.SurfaceOperators``) or
-    :meth:`from_arrays` (plain numpy arrays / scipy or torch sparse matrices / COO triplets).
-    """
-
-    def __init__(
-        self,
-        mass: np.ndarray,
-        evals: np.ndarray,
-        evecs: np.ndarray,
-        grad_x: sp.csr_matrix,
-        grad_y: sp.csr_matrix,
-        *,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
-    ) -> None:
-        self._np = (mass, evals, evecs, grad_x, grad_y)  # float64 originals, for .to()
-        self.device = torch.device(device) if device is not None else torch.device("cpu")
-        self.dtype = dtype
-        self.mass = torch.from_numpy(mass).to(device=self.device, dtype=dtype)
-        self.evals = torch.from_numpy(evals).to(device=self.device, dtype=dtype)
-        self.evecs = torch.from_numpy(np.ascontiguousarray(evecs)).to(device=self.device, dtype=dtype)
-        self.evecs_t_mass = (
-            torch.from_numpy(np.ascontiguousarray((evecs * mass[:, None]).T)).to(device=self.device, dtype=dtype)
-        )
-        self.grad_x = _csr_to_torch(grad_x, dtype, self.device)
-        self.grad_y = _csr_to_torch(grad_y, dtype, self.device)
-        # Stacked [grad_x; grad_y] (2V, V) and its transpose (for backward).
-        stack = sp.vstack([grad_x, grad_y], format="csr")
-        stack.sort_indices()
-        stack_t = stack.T.tocsr()
-        stack_t.sort_indices()
-        np_dtype = {torch.float32: np.float32, torch.float64: np.float64}.get(dtype)
-        self._use_scipy = self.device.type == "cpu" and np_dtype is not None
-        self._tiles: dict[tuple[int, int], sp.csr_matrix] = {}
-        if self._use_scipy:
-            self._stack = stack.astype(np_dtype)
-            self._stack_t = stack_t.astype(np_dtype)
-        else:
-            self._stack = _csr_to_torch(stack, dtype, self.device)
-            self._stack_t = _csr_to_torch(stack_t, dtype, self.device)
-
-    # -- construction ----------------------------------------------------------------------------
-
-    @classmethod
-    def from_arrays(
-        cls,
-        mass: np.ndarray | torch.Tensor,
-        evals: np.ndarray | torch.Tensor,
-        evecs: np.ndarray | torch.Tensor,
-        grad_x: SparseLike,
-        grad_y: SparseLike,
-        *,
-        k_eig: int | None = None,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
-    ) -> TorchOperators:
-        """Build from plain arrays.
-
-        Args:
-            mass: (V,) vertex areas; evals: (k,); evecs: (V, k).
-            grad_x, grad_y: (V, V) scipy sparse, torch sparse, or COO triplets (rows, cols, vals).
-            k_eig: keep only the first ``k_eig`` eigenpairs (default: all).
-        Raises:
-            OperatorError: inconsistent shapes, non-finite values, dense gradient matrices.
-        """
-
-        def arr(a: Any, name: str) -> np.ndarray:
-            if isinstance(a, torch.Tensor):
-                a = a.detach().cpu().numpy()
-            out = np.asarray(a, dtype=np.float64)
-            if not np.all(np.isfinite(out)):
-                raise OperatorError(f"operator {name} contains NaN or infinite values")
-            return out
-
-        m, lam, phi = arr(mass, "mass"), arr(evals, "evals"), arr(evecs, "evecs")
-        if m.ndim != 1:
-            raise OperatorError(f"mass must have shape (V,), got {m.shape}")
-        n = m.shape[0]
-        if lam.ndim != 1 or phi.ndim != 2 or phi.shape != (n, lam.shape[0]):
-            raise OperatorError(f"evals {lam.shape} / evecs {phi.shape} do not match mass ({n},): expected (k,) and (V, k)")
-        if k_eig is not None:
-            if k_eig < 1 or k_eig > lam.shape[0]:
-                raise OperatorError(f"k_eig={k_eig} requested but the operators hold {lam.shape[0]} eigenpairs")
-            lam, phi = lam[:k_eig], phi[:, :k_eig]
-        gx = _to_scipy_csr(grad_x, n, "grad_x")
-        gy = _to_scipy_csr(grad_y, n, "grad_y")
-        return cls(m, lam.copy(), np.ascontiguousarray(phi), gx, gy, device=device, dtype=dtype)
-
-    @classmethod
-    def from_surface(
-        cls,
-        ops: Any,
-        device: torch.device | str | None = None,
-        dtype: torch.dtype = torch.float32,
-        *,
-        k_eig: int | None = None,
-    ) -> TorchOperators:
-        """Build from a ``SurfaceOperators`` (fields ``mass``, ``evals``, ``evecs``, ``grad_x``, ``grad_y``)."""
-        try:
-            fields = (ops.mass, ops.evals, ops.evecs, ops.grad_x, ops.grad_y)
-        except AttributeError as exc:
-            raise OperatorError(f"not a SurfaceOperators object ({type(ops).__name__}): {exc}") from exc
-        return cls.from_arrays(*fields, k_eig=k_eig, device=device, dtype=dtype)
-
-    def to(self, device: torch.device | str | None = None, dtype: torch.dtype | None = None) -> TorchOperators:
-        """The same operators on another device / dtype (rebuilt from the float64 originals)."""
-        device = torch.device(device) if device is not None else self.device
-        dtype = dtype if dtype is not None else self.dtype
-        if device == self.device and dtype == self.dtype:
-            return self
-        return TorchOperators(*self._np, device=device, dtype=dtype)
-
-    # -- properties ------------------------------------------------------------------------------
-
-    @property
-    def num_vertices(self) -> int:
-        """V."""
-        return int(self.mass.shape[0])
-
-    @property
-    def k_eig(self) -> int:
-        """Number of eigenpairs k."""
-        return int(self.evals.shape[0])
-
-    # -- products --------------------------------------------------------------------------------
-
-    def _stack_apply(self, x: torch.Tensor, transpose: bool) -> torch.Tensor:
-        m = self._stack_t if transpose else self._stack
-        if self._use_scipy:
-            out = m @ x.detach().contiguous().numpy()
-            return torch.from_numpy(np.ascontiguousarray(out))
-        return m @ x.contiguous()
-
-    def stacked_gradient_into(self, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """out (2V, n) = [grad_x; grad_y] @ x for x (V, n), without allocating (inference only)."""
-        if self._use_scipy and _csr_matvecs is not None and x.is_contiguous() and out.is_contiguous():
-            m = self._stack
-            out.zero_()
-            xn, yn = x.detach().numpy(), out.detach().numpy()
-            _csr_matvecs(m.shape[0], m.shape[1], xn.shape[1], m.indptr, m.indices, m.data, xn.ravel(), yn.ravel())
-            return out
-        out.copy_(self._stack_apply(x, transpose=False))
-        return out
-
-    @property
-    def supports_tiled_gradient(self) -> bool:
-        """Whether :meth:`tile_gradient_into` runs the compiled row-block kernel (CPU, scipy available)."""
-        return self._use_scipy and _csr_matvecs is not None
-
-    def tile_gradient_into(self, start: int, stop: int, x: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
-        """out (2(stop-start), n) = [grad_x[start:stop]; grad_y[start:stop]] @ x for x (V, n) (inference only).
-
-        The row blocks are sliced once per (start, stop) and cached.
-        """
-        key = (start, stop)
-        m = self._tiles.get(key)
-        if m is None:
-            m = sp.vstack([self._stack[start:stop], self._stack[self.num_vertices + start:self.num_vertices + stop]],
-                          format="csr")
-            m.sort_indices()
-            if len(self._tiles) > 4096:  # bound the cache (many distinct chunk sizes)
-                self._tiles.clear()
-            self._tiles[key] = m
-        out.zero_()
-        xn, yn = x.detach().numpy(), out.detach().numpy()
-        _csr_matvecs(m.shape[0], m.shape[1], xn.shape[1], m.indptr, m.indices, m.data, xn.ravel(), yn.ravel())
-        return out
-
-    def gradients(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """(grad_x @ x, grad_y @ x) for x (V, n), with ONE sparse product (differentiable in x)."""
-        out = _StackedGradient.apply(x, self)
-        n = self.num_vertices
-        return out[:n], out[n:]
-
-
-class _StackedGradient(torch.autograd.Function):
-    """y = [grad_x; grad_y] @ x (2V, n); backward uses the precomputed transpose."""
-
-    @staticmethod
-    def forward(ctx: Any, x: torch.Tensor, ops: TorchOperators) -> torch.Tensor:  # type: ignore[override]
-        ctx.ops = ops
-        return ops._stack_apply(x, transpose=False)
-
-    @staticmethod
-    def backward(ctx: Any, grad_out: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
-        return ctx.ops._stack_apply(grad_out, transpose=True), None
-
-
-#: heat-kernel coefficients below this are set to 0: they are invisible in float32 sums (eps 1.2e-7),
-#: and left alone they become denormal numbers (exp(-lambda t) < 1.2e-38 for lambda t > 87, reached
-#: on dense meshes), which slow every later GEMM by 3-5x (measured: 105 vs 30 ms per decoder frame
-#: on a 10k-vertex mesh).
-HEAT_COEF_CUTOFF = 1e-20
-
-
-def heat_coefficients(evals: torch.Tensor, times: torch.Tensor) -> torch.Tensor:
-    """(k, C) spectral heat-kernel coefficients exp(-evals[j] * times[c]), flushed to 0 below 1e-20."""
-    c = torch.exp(-evals[:, None] * times[None, :])
-    return torch.where(c < HEAT_COEF_CUTOFF, torch.zeros_like(c), c)
-
-
-class _ClampMinProjected(torch.autograd.Function):
-    """max(t, t_min) whose gradient behaves like the reference's in-place clamp (projected gradient).
-
-    The reference clamps the parameter in place before every use, so a parameter at the bound can
-    leave it upwards. A plain functional ``clamp`` would block the gradient below the bound, and the
-    zero-initialised times would never train. Here the gradient passes wherever t >= t_min, and below
-    the bound only when the descent step increases t.
-    """
-
-    @staticmethod
-    def forward(ctx: Any, t: torch.Tensor, t_min: float) -> torch.Tensor:  # type: ignore[override]
-        below = t < t_min
-        ctx.save_for_backward(below)
-        return torch.where(below, torch.full_like(t, t_min), t)
-
-    @staticmethod
-    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor, None]:  # type: ignore[override]
-        (below,) = ctx.saved_tensors
-        return torch.where(below & (g > 0), torch.zeros_like(g), g), None
-
-
-# ------------------------------------------------------------------------------------------------
-# layers
-# ------------------------------------------------------------------------------------------------
-
-
-class MiniMLP(nn.Sequential):
-    """Linear -> ReLU -> ... -> Linear (no activation after the last), named like the reference.
-
-    Children: ``{name}_mlp_layer_{i:03d}`` (Linear), ``{name}_mlp_act_{i:03d}`` (ReLU) and, with
-    dropout, ``{name}_mlp_layer_dropout_{i:03d}`` (p = 0.5, before every Linear but the first).
-    """
-
-    def __init__(self, layer_sizes: Sequence[int], dropout: bool = False, name: str = "miniMLP") -> None:
-        super().__init__()
-        for i in range(len(layer_sizes) - 1):
-            last = i + 2 == len(layer_sizes)
-            if dropout and i > 0:
-                self.add_module(f"{name}_mlp_layer_dropout_{i:03d}", nn.Dropout(p=0.5))
-            self.add_module(f"{name}_mlp_layer_{i:03d}", nn.Linear(layer_sizes[i], layer_sizes[i + 1]))
-            if not last:
-                self.add_module(f"{name}_mlp_act_{i:03d}", nn.ReLU())
-
-
-class LearnedTimeDiffusion(nn.Module):
-    """Spectral heat diffusion with one learned time per channel (unit^2), clamped >= 1e-8."""
-
-    def __init__(self, width: int) -> None:
-        super().__init__()
-        self.width = width
-        self.diffusion_time = nn.Parameter(torch.zeros(width))  # reference init: 0 (-> clamped to 1e-8)
-
-    def times(self) -> torch.Tensor:
-        """(C,) the clamped diffusion times actually used."""
-        return _ClampMinProjected.apply(self.diffusion_time, DIFFUSION_TIME_MIN)
-
-    def forward(self, x: torch.Tensor, ops: TorchOperators) -> torch.Tensor:
-        """x (V, b, C) -> diffused (V, b, C): evecs (exp(-evals t) * (evecs^T (mass * x)))."""
-        v, b, c = x.shape
-        t = self.times()
-        coefs = heat_coefficients(ops.evals, t)  # (k, C)
-        spec = (ops.evecs_t_mass @ x.reshape(v, b * c)).view(-1, b, c)  # (k, b, C)
-        spec = spec * coefs[:, None, :]
-        return (ops.evecs @ spec.view(-1, b * c)).view(v, b, c)
-
-
-class SpatialGradientFeatures(nn.Module):
-    """Rotation-aware gradient features tanh(gx * Re + gy * Im), Re + i Im = (A_re + i A_im)(gx + i gy)."""
-
-    def __init__(self, width: int) -> None:
-        super().__init__()
-        self.width = width
-        self.A_re = nn.Linear(width, width, bias=False)
-        self.A_im = nn.Linear(width, width, bias=False)
-
-    def complex_weights(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """(wx, wy), each (C, 2C), with [Re | Im] = gx @ wx + gy @ wy."""
-        w_re_t, w_im_t = self.A_re.weight.t(), self.A_im.weight.t()
-        return torch.cat([w_re_t, w_im_t], 1), torch.cat([-w_im_t, w_re_t], 1)
-
-    def forward(self, gx: torch.Tensor, gy: torch.Tensor,
-                weights: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
-        """gx, gy (N, C) -> (N, C)."""
-        c = self.width
-        wx, wy = weights if weights is not None else self.complex_weights()
-        both = torch.addmm(torch.mm(gx, wx), gy, wy)  # two GEMMs, no concatenated input
-        s = gx * both[:, :c]
-        s.addcmul_(gy, both[:, c:])
-        return s.tanh_()
-
-
-class DiffusionNetBlock(nn.Module):
-    """x + MLP([x, diffuse(x), gradient_features(grad diffuse(x))]) on (V, b, C) activations.
+class DiffusionNetBlock(reference.DiffusionNetBlock):
+    """The reference block (same parameters) on (V, b, C) activations: b frames folded into the columns.
 
     Two code paths compute the same function: an autograd-friendly one (training, traces) and an
     inference one (no autograd) that writes into reused buffers and runs the per-vertex part
@@ -436,13 +80,6 @@ class DiffusionNetBlock(nn.Module):
     """
 
     row_tile = 4096
-
-    def __init__(self, width: int, mlp_hidden: Sequence[int], dropout: bool = False) -> None:
-        super().__init__()
-        self.width = width
-        self.diffusion = LearnedTimeDiffusion(width)
-        self.gradient_features = SpatialGradientFeatures(width)
-        self.mlp = MiniMLP([3 * width, *mlp_hidden, width], dropout=dropout)
 
     # -- per-vertex part -------------------------------------------------------------------------
 
@@ -454,7 +91,7 @@ class DiffusionNetBlock(nn.Module):
         ``h_init`` (N, H1), if given, replaces ``x @ W1[:, :C]^T + b1`` (precomputed by the caller).
         """
         c = self.width
-        gf = self.gradient_features(gx, gy, cw)
+        gf = _gradient_features(gx, gy, cw)
         children = list(self.mlp.children())
         layers = [m for m in children if isinstance(m, nn.Linear)]
         drops = [m for m in children if isinstance(m, nn.Dropout)]  # one before each Linear but the first
@@ -489,7 +126,7 @@ class DiffusionNetBlock(nn.Module):
         }
 
     def _pointwise_infer(self, x: torch.Tensor, x_dif: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor,
-                         out: torch.Tensor, ws: _Workspace, wts: dict[str, Any],
+                         out: torch.Tensor, ws: Workspace, wts: dict[str, Any],
                          h_init: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """out (N, C) = x + MLP(concat[x, x_dif, gf]) for (N, C) tiles, with no allocation."""
         n, c = x.shape
@@ -525,7 +162,7 @@ class DiffusionNetBlock(nn.Module):
     def _tile_step(self, b: int) -> int:
         return max(1, self.row_tile // max(1, b))
 
-    def forward_infer(self, x: torch.Tensor, ops: TorchOperators, ws: _Workspace, out: torch.Tensor) -> torch.Tensor:
+    def forward_infer(self, x: torch.Tensor, ops: TorchOperators, ws: Workspace, out: torch.Tensor) -> torch.Tensor:
         """Inference version of :meth:`forward`: x (V, b, C) -> out (V, b, C) (a caller's buffer)."""
         v, b, c = x.shape
         k = ops.k_eig
@@ -553,7 +190,7 @@ class DiffusionNetBlock(nn.Module):
             self._pointwise_infer(x[s:e].view(n, c), xd3[s:e].view(n, c), gx_t, gy_t, out[s:e].view(n, c), ws, wts)
         return out
 
-    def forward_separable_infer(self, hv: torch.Tensor, hf: torch.Tensor, pre: dict[str, Any], ws: _Workspace,
+    def forward_separable_infer(self, hv: torch.Tensor, hf: torch.Tensor, pre: dict[str, Any], ws: Workspace,
                                 out: torch.Tensor) -> torch.Tensor:
         """Inference version of :meth:`forward_separable`; everything per vertex tile, nothing (V, b, C) but out."""
         v, c = hv.shape
@@ -584,7 +221,7 @@ class DiffusionNetBlock(nn.Module):
         """x (V, b, C) -> (V, b, C)."""
         v, b, c = x.shape
         x_dif = self.diffusion(x, ops)
-        g = _StackedGradient.apply(x_dif.reshape(v, b * c), ops).view(2, v, b, c)  # one sparse product
+        g = StackedGradient.apply(x_dif.reshape(v, b * c), ops).view(2, v, b, c)  # one sparse product
         return self._finish(x, x_dif, g[0], g[1], None, trace, prefix)
 
     def forward_separable(self, hv: torch.Tensor, hf: torch.Tensor, ops: TorchOperators,
@@ -611,7 +248,7 @@ class DiffusionNetBlock(nn.Module):
         spec_v = (ops.evecs_t_mass @ hv) * coefs
         spec_1 = (ops.evecs_t_mass @ ones) * coefs  # (k, C)
         both = ops.evecs @ torch.cat([spec_v, spec_1], 1)  # (V, 2C): [diffuse(hv) | D]
-        g = _StackedGradient.apply(both, ops)  # (2V, 2C)
+        g = StackedGradient.apply(both, ops)  # (2V, 2C)
         first = [m for m in self.mlp.children() if isinstance(m, nn.Linear)][0]
         w1a = first.weight[:, :c]
         return {
@@ -626,7 +263,7 @@ class DiffusionNetBlock(nn.Module):
         """Per-vertex part on (V, b, C) tensors (autograd-friendly)."""
         v, b, c = x.shape
         n = v * b
-        cw = self.gradient_features.complex_weights()
+        cw = _complex_weights(self.gradient_features)
         out, gf = self._pointwise(x.reshape(n, c), x_dif.reshape(n, c), gx.reshape(n, c), gy.reshape(n, c), cw,
                                   None if h_init is None else h_init.reshape(n, -1))
         out = out.view(v, b, c)
@@ -638,8 +275,8 @@ class DiffusionNetBlock(nn.Module):
         return out
 
 
-class DiffusionNet(nn.Module):
-    """DiffusionNet (spectral diffusion, gradient features with rotations, outputs at vertices).
+class DiffusionNet(reference.DiffusionNet):
+    """DiffusionNet (spectral diffusion, gradient features with rotations, outputs at vertices), batched.
 
     Args:
         c_in: input channels; c_out: output channels.
@@ -649,6 +286,8 @@ class DiffusionNet(nn.Module):
         checkpoint_chunks: recompute each chunk in backward (activation checkpointing) so that
             training keeps the activations of one chunk only.
     """
+
+    block_type = DiffusionNetBlock
 
     def __init__(
         self,
@@ -662,7 +301,6 @@ class DiffusionNet(nn.Module):
         frame_chunk: int = 16,
         checkpoint_chunks: bool = False,
     ) -> None:
-        super().__init__()
         if min(c_in, c_out, width, n_block) < 1 or any(h < 1 for h in mlp_hidden):
             raise ConfigError(
                 f"DiffusionNet sizes must be positive: c_in={c_in} c_out={c_out} width={width} "
@@ -670,19 +308,9 @@ class DiffusionNet(nn.Module):
             )
         if frame_chunk < 1:
             raise ConfigError(f"frame_chunk must be >= 1, got {frame_chunk}")
-        self.c_in, self.c_out, self.width, self.n_block = c_in, c_out, width, n_block
-        self.mlp_hidden = tuple(int(h) for h in mlp_hidden)
+        super().__init__(c_in, c_out, width, n_block, mlp_hidden, dropout)
         self.frame_chunk = int(frame_chunk)
         self.checkpoint_chunks = bool(checkpoint_chunks)
-        self.first_lin = nn.Linear(c_in, width)
-        self.last_lin = nn.Linear(width, c_out)
-        for i in range(n_block):
-            self.add_module(f"block_{i}", DiffusionNetBlock(width, self.mlp_hidden, dropout))
-
-    @property
-    def blocks(self) -> list[DiffusionNetBlock]:
-        """The residual blocks, in order."""
-        return [getattr(self, f"block_{i}") for i in range(self.n_block)]
 
     # -- checks ----------------------------------------------------------------------------------
 
@@ -712,7 +340,7 @@ class DiffusionNet(nn.Module):
             h = block(h, ops, trace, f"block{i}_")
         return self.last_lin(h).transpose(0, 1)
 
-    def _chunk_infer(self, first_infer: Any, b: int, ops: TorchOperators, ws: _Workspace) -> torch.Tensor:
+    def _chunk_infer(self, first_infer: Any, b: int, ops: TorchOperators, ws: Workspace) -> torch.Tensor:
         shape = (ops.num_vertices, b, self.width)
         h = first_infer(ws, ws.get("act0", shape))
         for i, block in enumerate(self.blocks[1:], start=1):
@@ -726,7 +354,7 @@ class DiffusionNet(nn.Module):
             raise ConfigError(f"frame_chunk must be >= 1, got {chunk}")
         outs = []
         if self._fast_path(trace):
-            ws = _Workspace(ops.device, ops.dtype)
+            ws = Workspace(ops.device, ops.dtype)
             for s in range(0, batch, chunk):
                 e = min(batch, s + chunk)
                 outs.append(self._chunk_infer(first_infer_for(s, e), e - s, ops, ws))
@@ -773,7 +401,7 @@ class DiffusionNet(nn.Module):
             return first
 
         def first_infer_for(s: int, e: int) -> Any:
-            def first(ws: _Workspace, out: torch.Tensor) -> torch.Tensor:
+            def first(ws: Workspace, out: torch.Tensor) -> torch.Tensor:
                 h = self.first_lin(x[s:e].transpose(0, 1))  # (V, b, W)
                 return block0.forward_infer(h, ops, ws, out)
             return first
@@ -824,7 +452,7 @@ class DiffusionNet(nn.Module):
             return first
 
         def first_infer_for(s: int, e: int) -> Any:
-            def first(ws: _Workspace, out: torch.Tensor) -> torch.Tensor:
+            def first(ws: Workspace, out: torch.Tensor) -> torch.Tensor:
                 return block0.forward_separable_infer(hv, hf[s:e], pre, ws, out)
             return first
 
