@@ -1,1 +1,0 @@
-"""Implementation modules of :mod:`scantalk.nn.audio` (import from there)."""
