@@ -11,19 +11,21 @@ exactly the input's vertex count and order.
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from scantalk.animation import Animation
 from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import ConfigError, MeshError
-from scantalk.nn.inference import predict_displacements
+from scantalk.nn.inference import model_operators, predict_displacements
+from scantalk.runtime import apply_threads
 
 log = logging.getLogger(__name__)
 
@@ -67,15 +69,51 @@ def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.
     return load_audio_array(np.asarray(audio), SAMPLE_RATE), None
 
 
-def animate(
+@dataclass
+class PreparedFace:
+    """A mesh made ready for the model: repaired, aligned into the model frame, checked.
+
+    Attributes:
+        user_mesh: the mesh as given (its frame, units and vertex order are the output's).
+        work: the mesh the model sees (after repair), in the user's frame.
+        template: (V_work, 3) float64 vertices of ``work`` in the model frame (metres).
+        align: the alignment estimate (``align.alignment`` maps displacements back).
+        fixed: the repair result (its ``lift`` maps per-work-vertex values to the input's vertices),
+            or None without repair.
+        report: what was found and done (input, repair, alignment, face_check, mouth, warnings).
+    """
+
+    user_mesh: Any
+    work: Any
+    template: np.ndarray
+    align: Any
+    fixed: Any
+    report: dict[str, Any]
+    #: the model's surface operators of ``template`` (filled on first use, reused by batch and stream)
+    operators: Any = None
+
+    def model_operators(self, model: Any) -> Any:
+        """The operators ``model`` needs for ``template`` (computed or read from the cache once)."""
+        if self.operators is None:
+            self.operators = model_operators(model, self.template, self.work.faces)
+        return self.operators
+
+    def to_user(self, disp: np.ndarray) -> np.ndarray:
+        """(T, V_work, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame."""
+        disp_user = self.align.alignment.displacement_to_user(disp).astype(np.float32)
+        if self.fixed is not None:
+            disp_user = self.fixed.lift(disp_user)
+        vertices = self.user_mesh.vertices.astype(np.float32)[None] + disp_user
+        if not np.isfinite(vertices).all():
+            raise MeshError(f"{self.user_mesh.name}: the model produced non-finite vertices; please report this")
+        return vertices
+
+
+def prepare_face(
     mesh: Any,
-    audio: Any = None,
     *,
-    text: str | None = None,
-    voice: str | None = None,
-    model: Any = None,
+    duration_s: float = 0.0,
     fps: float = 30.0,
-    device: str = "cpu",
     scale: float | None = None,
     units: str | None = None,
     up: str | None = None,
@@ -84,42 +122,18 @@ def animate(
     auto_orient: bool = False,
     repair: bool = True,
     max_vertices: int = DEFAULT_MAX_VERTICES,
-    window_s: float = 20.0,
-    overlap_s: float = 1.0,
-    progress: Callable[[int, int], None] | None = None,
-) -> Animation:
-    """Animate a face mesh from speech.
+) -> PreparedFace:
+    """Read (a path) or take (a Mesh) a face mesh, repair it and put it into the model frame.
 
-    Args:
-        mesh: a path (OBJ, PLY, OFF, STL) or a :class:`~scantalk.geometry.mesh.Mesh`.
-        audio: an audio file path, a (N,) waveform at 16 kHz, or ``(waveform, sample_rate)``.
-        text: text to synthesise with espeak-ng instead of ``audio``.
-        voice: espeak-ng voice for ``text`` (default ``en-us``).
-        model: a loaded model, a checkpoint path (our directory or a published ``.pth.tar``),
-            or None for the embedded default model.
-        fps: output frame rate.
-        device: torch device for the network.
-        scale, units, up, forward, transform, auto_orient: how to put the mesh into the model
-            frame (see :func:`scantalk.geometry.align.estimate_alignment`).
-        repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
-        max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
-        window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
-        progress: called as ``progress(done, total)`` after each window.
-
-    Returns:
-        an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
-        vertex order.
+    ``duration_s`` and ``fps`` only size the time/memory estimate of the ``max_vertices`` refusal.
+    The other arguments are :func:`animate`'s.
     """
     from scantalk.geometry.align import estimate_alignment, face_likeness
     from scantalk.geometry.inspect import find_mouth_opening
     from scantalk.geometry.io import read_mesh
     from scantalk.geometry.mesh import Mesh
     from scantalk.geometry.repair import repair_mesh
-    from scantalk.nn.checkpoint import load_model
 
-    t_start = time.perf_counter()
-    if fps <= 0 or not np.isfinite(fps):
-        raise ConfigError(f"fps must be a positive number, got {fps}")
     user_mesh = mesh if isinstance(mesh, Mesh) else read_mesh(mesh)
     if user_mesh.is_point_cloud:
         raise MeshError(
@@ -128,12 +142,6 @@ def animate(
         )
     report: dict[str, Any] = {"input": {"mesh": user_mesh.name, "vertices": user_mesh.num_vertices,
                                         "faces": user_mesh.num_faces}}
-    waveform, audio_path = _load_waveform(audio, text, voice)
-    duration = waveform.shape[0] / SAMPLE_RATE
-    report["audio"] = {"path": audio_path, "text": text, "duration_s": duration}
-    if float(np.abs(waveform).max(initial=0.0)) < 1e-4:
-        report.setdefault("warnings", []).append("silent audio: the face will stay (almost) neutral")
-
     if repair:
         fixed = repair_mesh(user_mesh)
         work = fixed.mesh
@@ -142,7 +150,7 @@ def animate(
         fixed = None
         work = user_mesh
     if work.num_vertices > max_vertices:
-        est = estimate_cost(work.num_vertices, int(duration * fps))
+        est = estimate_cost(work.num_vertices, int(duration_s * fps))
         raise MeshError(
             f"{user_mesh.name}: {work.num_vertices} vertices is above --max-vertices {max_vertices}; "
             f"this run would take about {est['seconds']:.0f} s and {est['memory_mb'] / 1024:.1f} GB on 2 CPU "
@@ -172,6 +180,12 @@ def animate(
         )
     for w in warnings:
         log.warning(w)
+    return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report)
+
+
+def resolve_model(model: Any, device: str = "cpu") -> Any:
+    """A loaded model (None = the embedded default, a path = a checkpoint) on ``device``, in eval mode."""
+    from scantalk.nn.checkpoint import load_model
 
     if model is None:
         from scantalk.assets import default_model_path
@@ -179,23 +193,88 @@ def animate(
         model = load_model(default_model_path())
     elif isinstance(model, (str, Path)):
         model = load_model(model)
-    model = model.to(device).eval()
+    return model.to(device).eval()
+
+
+def animate(
+    mesh: Any,
+    audio: Any = None,
+    *,
+    text: str | None = None,
+    voice: str | None = None,
+    model: Any = None,
+    fps: float = 30.0,
+    device: str = "cpu",
+    scale: float | None = None,
+    units: str | None = None,
+    up: str | None = None,
+    forward: str | None = None,
+    transform: np.ndarray | None = None,
+    auto_orient: bool = False,
+    repair: bool = True,
+    max_vertices: int = DEFAULT_MAX_VERTICES,
+    window_s: float = 20.0,
+    overlap_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
+) -> Animation:
+    """Animate a face mesh from speech.
+
+    Args:
+        mesh: a path (OBJ, PLY, OFF, STL), a :class:`~scantalk.geometry.mesh.Mesh`, or a
+            :class:`PreparedFace` (then the alignment arguments are not used and its operators are reused).
+        audio: an audio file path, a (N,) waveform at 16 kHz, or ``(waveform, sample_rate)``.
+        text: text to synthesise with espeak-ng instead of ``audio``.
+        voice: espeak-ng voice for ``text`` (default ``en-us``).
+        model: a loaded model, a checkpoint path (our directory or a published ``.pth.tar``),
+            or None for the embedded default model.
+        fps: output frame rate.
+        device: torch device for the network.
+        scale, units, up, forward, transform, auto_orient: how to put the mesh into the model
+            frame (see :func:`scantalk.geometry.align.estimate_alignment`).
+        repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
+        max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
+        window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
+        progress: called as ``progress(done, total)`` after each window.
+        threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
+            (the usable cores minus the current load, so that shared cores are never oversubscribed).
+
+    Returns:
+        an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
+        vertex order.
+    """
+    t_start = time.perf_counter()
+    if fps <= 0 or not np.isfinite(fps):
+        raise ConfigError(f"fps must be a positive number, got {fps}")
+    plan = apply_threads(threads)
+    waveform, audio_path = _load_waveform(audio, text, voice)
+    duration = waveform.shape[0] / SAMPLE_RATE
+    face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
+        mesh, duration_s=duration, fps=fps, scale=scale, units=units, up=up, forward=forward,
+        transform=transform, auto_orient=auto_orient, repair=repair, max_vertices=max_vertices,
+    )
+    report = copy.deepcopy(face.report)
+    report["runtime"] = plan.to_dict()
+    report["audio"] = {"path": audio_path, "text": text, "duration_s": duration}
+    if float(np.abs(waveform).max(initial=0.0)) < 1e-4:
+        report["warnings"].append("silent audio: the face will stay (almost) neutral")
+        log.warning(report["warnings"][-1])
+    model = resolve_model(model, device)
+    t_ops = time.perf_counter()
+    operators = face.model_operators(model)
+    t_ops = time.perf_counter() - t_ops
     disp, timings = predict_displacements(
-        model, template, work.faces, waveform, fps, device=device,
+        model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
         window_s=window_s, overlap_s=overlap_s, progress=progress,
     )
-    disp_user = align.alignment.displacement_to_user(disp).astype(np.float32)
-    if fixed is not None:
-        disp_user = fixed.lift(disp_user)
-    vertices = user_mesh.vertices.astype(np.float32)[None] + disp_user
-    if not np.isfinite(vertices).all():
-        raise MeshError(f"{user_mesh.name}: the model produced non-finite vertices; please report this")
+    timings["operators_s"] = t_ops
+    vertices = face.to_user(disp)
     timings["total_s"] = time.perf_counter() - t_start
     report["timings"] = timings
     report["output"] = {"frames": int(vertices.shape[0]), "fps": fps, "vertices": int(vertices.shape[1])}
     return Animation(
         vertices=vertices,
-        faces=user_mesh.faces,
+        faces=face.user_mesh.faces,
         fps=float(fps),
         audio=waveform,
         audio_path=audio_path,

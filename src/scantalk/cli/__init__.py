@@ -1,8 +1,10 @@
 """The `scantalk` command line: one module per sub-command in this package.
 
 Each sub-command module defines ``add_parser(subparsers) -> argparse.ArgumentParser``
-and ``run(args) -> int``. Modules are imported when the parser is built, so every
-command's ``--help`` documents every option.
+and ``run(args) -> int``. Only the module of the command being run is imported (so that
+``scantalk --help`` and ``scantalk CMD --help`` start in a fraction of a second, without numpy or
+torch); ``scantalk --help`` lists every command with its one-line :data:`SUMMARIES` entry, and
+every command's own ``--help`` documents every option.
 """
 
 from __future__ import annotations
@@ -26,11 +28,26 @@ COMMANDS: dict[str, str] = {
     "import-checkpoint": "scantalk.cli.import_checkpoint",
     "synth": "scantalk.cli.synth",
     "head": "scantalk.cli.head",
+    "stream": "scantalk.cli.stream",
+}
+#: sub-command name -> the one-line help ``scantalk --help`` shows (the same text as each module's
+#: ``add_parser(help=...)``; a test keeps the two equal).
+SUMMARIES: dict[str, str] = {
+    "evaluate": "LVE / MVE / FDD of predictions or of a model on a dataset split",
+    "animate": "animate a face mesh from speech",
+    "inspect": "report a mesh's size, units, components, boundary loops, defects and repair plan",
+    "train": "train a model from a config file",
+    "export": "convert an animation .npz (from `scantalk animate`) to OBJ/PLY, PC2, MDD, glTF, USD or MP4",
+    "import-checkpoint": "convert the authors' released ScanTalk .pth.tar into a scantalk checkpoint directory",
+    "synth": "write a procedural speech-synchronised face dataset (generic layout) with exact ground truth",
+    "head": "write a procedural face mesh (to try scantalk without a mesh of your own)",
+    "stream": "animate a face from live speech (a file in real time, raw PCM on stdin, or a microphone)",
 }
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with every registered sub-command."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The top-level parser: every sub-command in full, or only ``command`` in full (the others
+    listed with their summary, without importing their modules)."""
 
     parser = argparse.ArgumentParser(
         prog="scantalk",
@@ -40,10 +57,23 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     for name, module_name in COMMANDS.items():
+        if command is not None and name != command:
+            sub.add_parser(name, help=SUMMARIES[name])
+            continue
         module = importlib.import_module(module_name)
         p = module.add_parser(sub)
         p.set_defaults(_run=module.run)
     return parser
+
+
+def _command_of(argv: Sequence[str]) -> str | None:
+    """The sub-command named in ``argv`` (the first token that is one), or None."""
+    for token in argv:
+        if token in COMMANDS:
+            return token
+        if not token.startswith("-"):
+            return None
+    return None
 
 
 #: Options whose values are signed axes ("-y"), which argparse would otherwise take for an option.
@@ -68,8 +98,10 @@ def join_axis_values(argv: Sequence[str]) -> list[str]:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `scantalk` console script; returns the process exit code."""
-    parser = build_parser()
-    args = parser.parse_args(join_axis_values(sys.argv[1:] if argv is None else list(argv)))
+    tokens = join_axis_values(sys.argv[1:] if argv is None else list(argv))
+    command = _command_of(tokens)
+    parser = build_parser(command or "")
+    args = parser.parse_args(tokens)
     logging.basicConfig(
         level=logging.DEBUG if args.verbose else logging.INFO,
         format="%(levelname)s %(name)s: %(message)s",

@@ -22,6 +22,10 @@ from scantalk.nn.diffusion_net import TorchOperators
 
 __all__ = [
     "blend_weights",
+    "merge_threshold",
+    "predict_window",
+    "window_frames",
+    "window_samples",
     "model_operators",
     "num_frames",
     "predict_displacements",
@@ -38,11 +42,27 @@ def model_operators(model: Any, vertices: np.ndarray, faces: np.ndarray | None) 
     return get_operators(vertices, faces, k_eig=cfg.k_eig, method=cfg.operator_method, eps_mode=cfg.eps_mode)
 
 
+def window_frames(fps: float, window_s: float, overlap_s: float) -> tuple[int, int]:
+    """(window, overlap) in frames for windows of ``window_s`` seconds sharing ``overlap_s`` seconds:
+    the window at least 8 frames, the overlap at most half of it."""
+    win = max(int(round(window_s * fps)), 8)
+    return win, min(max(int(round(overlap_s * fps)), 0), win // 2)
+
+
+def merge_threshold(win: int, ovl: int) -> int:
+    """A last window shorter than this (frames) is merged into the previous one (too short for the encoder)."""
+    return max(ovl + 4, win // 4)
+
+
 def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float) -> list[tuple[int, int]]:
     """Frame ranges [a, b) of overlapping windows (``window_s`` long, ``overlap_s`` shared, in seconds)
-    that cover [0, total_frames)."""
-    win = max(int(round(window_s * fps)), 8)
-    ovl = min(max(int(round(overlap_s * fps)), 0), win // 2)
+    that cover [0, total_frames).
+
+    Window k starts at ``k * (win - ovl)``; a stream can therefore compute window k as soon as it
+    knows the audio lasts at least ``(k + 1) * (win - ovl) + merge_threshold(win, ovl)`` frames
+    (then window k is neither the last one nor merged with it): see :mod:`scantalk.stream`.
+    """
+    win, ovl = window_frames(fps, window_s, overlap_s)
     if total_frames <= win:
         return [(0, total_frames)]
     plan = []
@@ -54,7 +74,7 @@ def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float
             break
         a = b - ovl
     # Avoid a last window too short for the audio encoder: merge it into the previous one.
-    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < max(ovl + 4, win // 4):
+    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < merge_threshold(win, ovl):
         plan[-2] = (plan[-2][0], total_frames)
         plan.pop()
     return plan
@@ -70,6 +90,23 @@ def blend_weights(n: int, ramp_in: int, ramp_out: int) -> np.ndarray:
             w[n - ramp_out :], 1.0 - (np.arange(ramp_out, dtype=np.float32) + 1.0) / (ramp_out + 1.0)
         )
     return w
+
+
+def window_samples(a: int, b: int, fps: float, num_samples: int) -> tuple[int, int]:
+    """The sample range [s0, s1) at 16 kHz of frames [a, b) (clipped to the audio's ``num_samples``)."""
+    return int(round(a / fps * SAMPLE_RATE)), min(int(round(b / fps * SAMPLE_RATE)), int(num_samples))
+
+
+def predict_window(model: Any, geometry: torch.Tensor, tops: TorchOperators, waveform: np.ndarray,
+                   frames: int, device: str = "cpu") -> tuple[np.ndarray, float, float]:
+    """One window: (frames, V, 3) float32 model-frame displacements of a waveform slice, and the
+    audio-encoder and decoder seconds. Call under ``torch.inference_mode()``."""
+    ta = time.perf_counter()
+    wav = torch.as_tensor(waveform, dtype=torch.float32, device=device)[None]
+    latent = model.encode_audio(wav, frames)[0]
+    tb = time.perf_counter()
+    disp = model.decode(geometry, latent, tops).float().cpu().numpy()
+    return disp, tb - ta, time.perf_counter() - tb
 
 
 def predict_displacements(
@@ -118,16 +155,10 @@ def predict_displacements(
         timings["mesh_encoder_s"] = time.perf_counter() - t1
         audio_s = decode_s = 0.0
         for i, (a, b) in enumerate(plan):
-            s0 = int(round(a / fps * SAMPLE_RATE))
-            s1 = min(int(round(b / fps * SAMPLE_RATE)), waveform.shape[0])
-            ta = time.perf_counter()
-            wav = torch.as_tensor(waveform[s0:s1], dtype=torch.float32, device=device)[None]
-            latent = model.encode_audio(wav, b - a)[0]
-            tb = time.perf_counter()
-            disp = model.decode(geometry, latent, tops).float().cpu().numpy()
-            tc = time.perf_counter()
-            audio_s += tb - ta
-            decode_s += tc - tb
+            s0, s1 = window_samples(a, b, fps, waveform.shape[0])
+            disp, enc_s, dec_s = predict_window(model, geometry, tops, waveform[s0:s1], b - a, device)
+            audio_s += enc_s
+            decode_s += dec_s
             ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
             ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
             w = blend_weights(b - a, ramp_in, ramp_out)
