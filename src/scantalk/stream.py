@@ -73,7 +73,8 @@ class FaceStream:
         sample_rate, channels: what :meth:`feed` receives.
         device, threads: torch device and threads (None = :mod:`scantalk.runtime`'s choice).
         on_frames: called as ``on_frames(first_index, vertices (k, V, 3))`` when frames are final.
-        keep: keep every emitted frame (for :meth:`vertices`); False bounds memory for endless input.
+        keep: keep every emitted frame and the audio (:meth:`vertices`, :meth:`audio`); False bounds
+            memory for endless input.
         **prepare: :func:`scantalk.pipeline.prepare_face` arguments (units, up, forward, ...).
     """
 
@@ -132,6 +133,7 @@ class FaceStream:
         self.stats = StreamStats()
         self.keep = keep
         self.frames: list[np.ndarray] = []  # every emitted (k, V, 3) block, in order (when keep)
+        self._kept_audio: list[np.ndarray] = []  # every 16 kHz sample (when keep)
 
     # -- input ---------------------------------------------------------------------------------
 
@@ -173,6 +175,8 @@ class FaceStream:
         if self._t_first is None:
             self._t_first = now
         self._audio = np.concatenate([self._audio, a])
+        if self.keep:
+            self._kept_audio.append(a)
         self._arrivals.append((self._num_samples(), now))
         return self._run(final=False)
 
@@ -183,6 +187,8 @@ class FaceStream:
         if self._resampler is not None:
             tail = self._resampler.resample_chunk(np.zeros(0, np.float32), last=True)
             self._audio = np.concatenate([self._audio, tail])
+            if self.keep:
+                self._kept_audio.append(tail)
         self._closed = True
         if self._num_samples() == 0:
             raise AudioError("the stream ended before any audio arrived")
@@ -274,6 +280,10 @@ class FaceStream:
             if count >= need:
                 return when
         return self._arrivals[-1][1] if self._arrivals else time.perf_counter()
+
+    def audio(self) -> np.ndarray:
+        """(N,) float32 every 16 kHz mono sample received (when ``keep``)."""
+        return np.concatenate(self._kept_audio) if self._kept_audio else np.zeros(0, np.float32)
 
     def vertices(self) -> np.ndarray:
         """(T, V, 3) every frame emitted so far."""

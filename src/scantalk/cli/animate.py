@@ -33,15 +33,14 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--model", default=None, help="checkpoint directory or published .pth.tar (default: the embedded model)")
     p.add_argument("--fps", type=float, default=30.0, help="output frame rate (default 30)")
     p.add_argument("--device", default="cpu", help="torch device, e.g. cpu or cuda (default cpu)")
-    g = p.add_argument_group("putting the mesh into the model frame (metres, y up, +z front)")
-    g.add_argument("--scale", type=float, default=None, help="factor from the mesh's units to metres")
-    g.add_argument("--units", choices=["m", "cm", "mm"], default=None, help="the mesh's units (default: guessed)")
-    g.add_argument("--up", default=None, help="the mesh's up axis, e.g. +z (default +y)")
-    g.add_argument("--forward", default=None, help="the axis the face looks along, e.g. -y (default +z)")
-    g.add_argument("--transform", type=Path, default=None, help="text or .npy file with a 4x4 mesh-to-model matrix")
-    g.add_argument("--auto-orient", action="store_true", help="rotate open face masks whose normals do not face +z")
-    g.add_argument("--no-repair", action="store_true", help="skip scan repair (not recommended for scans)")
-    g.add_argument("--max-vertices", type=int, default=250_000, help="refuse larger meshes (default 250000)")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch/BLAS threads (default: the free cores = usable cores minus the load average, "
+                        "so shared cores are never oversubscribed; also $SCANTALK_THREADS)")
+    p.add_argument("--batch", type=Path, default=None, metavar="DIR_OR_LIST",
+                   help="animate every audio file in this folder (or listed one per line in this text file) "
+                        "with the model and mesh loaded once; -o is then an output folder and --format the "
+                        "files' format (default npz)")
+    add_alignment_arguments(p)
     a = p.add_argument_group("audio windows")
     a.add_argument("--window", type=float, default=20.0, help="audio window in seconds (default 20)")
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
@@ -52,6 +51,28 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
+
+
+def add_alignment_arguments(p: argparse.ArgumentParser) -> None:
+    """The options that put a mesh into the model frame (shared by ``animate`` and ``stream``)."""
+    g = p.add_argument_group("putting the mesh into the model frame (metres, y up, +z front)")
+    g.add_argument("--scale", type=float, default=None, help="factor from the mesh's units to metres")
+    g.add_argument("--units", choices=["m", "cm", "mm"], default=None, help="the mesh's units (default: guessed)")
+    g.add_argument("--up", default=None, help="the mesh's up axis, e.g. +z (default +y)")
+    g.add_argument("--forward", default=None, help="the axis the face looks along, e.g. -y (default +z)")
+    g.add_argument("--transform", type=Path, default=None, help="text or .npy file with a 4x4 mesh-to-model matrix")
+    g.add_argument("--auto-orient", action="store_true", help="rotate open face masks whose normals do not face +z")
+    g.add_argument("--no-repair", action="store_true", help="skip scan repair (not recommended for scans)")
+    g.add_argument("--max-vertices", type=int, default=250_000, help="refuse larger meshes (default 250000)")
+
+
+def alignment_options(args: argparse.Namespace) -> dict:
+    """:func:`scantalk.pipeline.prepare_face` keywords from :func:`add_alignment_arguments`' options."""
+    return dict(
+        scale=args.scale, units=args.units, up=args.up, forward=args.forward,
+        transform=_read_transform(args.transform) if args.transform else None, auto_orient=args.auto_orient,
+        repair=not args.no_repair, max_vertices=args.max_vertices,
+    )
 
 
 def _read_transform(path: Path) -> np.ndarray:
@@ -75,9 +96,54 @@ def _check_output(path: Path, overwrite: bool) -> None:
         raise ExportError(f"{path}: the folder {parent} is not writable")
 
 
+def _save_options(args: argparse.Namespace) -> dict:
+    options: dict = {}
+    if args.side_view:
+        options["side_view"] = True
+    if args.size:
+        options["size"] = tuple(args.size) if len(args.size) == 2 else (args.size[0], args.size[0])
+    return options
+
+
+def _run_batch(args: argparse.Namespace) -> int:
+    from scantalk.batch import animate_batch, audio_files
+
+    if args.audio is not None or args.text is not None:
+        raise ConfigError("--batch takes the audio from DIR_OR_LIST: give no AUDIO or --text")
+    if not args.output.is_dir():
+        raise ExportError(f"{args.output}: with --batch, -o must be an existing folder")
+    files = audio_files(args.batch)
+    done = 0
+
+    def report(path: Path, anim) -> None:
+        nonlocal done
+        done += 1
+        if not args.quiet and not args.json:
+            print(f"[{done}/{len(files)}] wrote {path}: {anim.num_frames} frames "
+                  f"({anim.duration_s:.1f} s of speech in {anim.report['timings']['total_s']:.1f} s)", file=sys.stderr)
+
+    result = animate_batch(
+        args.mesh, files, args.output, format=args.format or "npz", overwrite=args.overwrite, model=args.model,
+        device=args.device, threads=args.threads, save_options=_save_options(args), on_done=report,
+        fps=args.fps, window_s=args.window, overlap_s=args.overlap, **alignment_options(args),
+    )
+    summary = {"written": [str(p) for p in result.written], "failed": result.failed, "audio_s": result.audio_s,
+               "wall_s": result.wall_s, "setup_s": result.setup_s}
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        for clip, err in result.failed.items():
+            print(f"error: {clip}: {err}", file=sys.stderr)
+        print(f"wrote {len(result.written)} of {len(files)} animations to {args.output} "
+              f"({result.audio_s:.1f} s of speech in {result.wall_s:.1f} s)")
+    return 1 if result.failed else 0
+
+
 def run(args: argparse.Namespace) -> int:
     from scantalk.pipeline import animate
 
+    if args.batch is not None:
+        return _run_batch(args)
     if args.audio is None and args.text is None:
         raise ConfigError("give an AUDIO file or --text \"...\"")
     _check_output(args.output, args.overwrite)
@@ -102,26 +168,16 @@ def run(args: argparse.Namespace) -> int:
             model=args.model,
             fps=args.fps,
             device=args.device,
-            scale=args.scale,
-            units=args.units,
-            up=args.up,
-            forward=args.forward,
-            transform=_read_transform(args.transform) if args.transform else None,
-            auto_orient=args.auto_orient,
-            repair=not args.no_repair,
-            max_vertices=args.max_vertices,
+            **alignment_options(args),
             window_s=args.window,
             overlap_s=args.overlap,
             progress=progress,
+            threads=args.threads,
         )
     finally:
         if bar is not None:
             bar.close()
-    options = {}
-    if args.side_view:
-        options["side_view"] = True
-    if args.size:
-        options["size"] = tuple(args.size) if len(args.size) == 2 else (args.size[0], args.size[0])
+    options = _save_options(args)
     result = anim.save(args.output, format=args.format, overwrite=args.overwrite, **options)
     out = result.path
     summary = {"file": str(out), "format": result.format, "notes": list(result.notes), **anim.report}
