@@ -1,133 +1,339 @@
-"""End-to-end `scantalk animate` wall time and peak memory, split by stage.
+"""Whole-process benchmark: the commands a user types, timed from process start to exit.
 
-Cases: 5 s and 60 s of real speech on the 5,023-vertex FLAME face, the 47k-vertex raw
-head scan and the 134k-vertex statue scan (from ../shared), with the embedded default
-model on the CPU. Each case runs in a fresh subprocess so its peak RSS is its own; the
-operator cache is cold for the first case of each mesh and warm after.
+Every case runs the real console command (``python -m scantalk ...``) in a fresh process and is
+timed from spawn to exit (interpreter start, imports, model loading, audio decoding, inference,
+writing); CPU time and peak RSS come from ``os.wait4``. Cases (the default model, CPU):
 
-    python benchmarks/animate.py [--json out.json] [--threads 2] [--quick]
+* ``import scantalk`` and ``scantalk --help``;
+* the README's first command (``scantalk head`` + ``scantalk animate --text ... -o talk.mp4``) with
+  a COLD cache (a fresh ``SCANTALK_CACHE_DIR``: Whisper conversion and operators included);
+* ``scantalk animate FLAME_sample.ply 5s.wav -o out.npz`` cold and warm, and 60 s of speech warm;
+* a folder of 20 clips (``--batch``), one process;
+* ``scantalk stream`` of 60 s of speech read in real time (latency audio in -> frame out);
+* threads: the warm 5 s case with ``--threads 1`` and ``--threads 2``, alone and beside a
+  CPU-bound process (a busy loop), and with the automatic choice beside it.
+
+Each timed case is the median of ``--repeats`` runs (default 3; the stream, batch and thread cases
+run ``--repeats-long`` times, default 1). The load average is recorded before and after every case.
+Real speech (LibriSpeech from ../shared) is concatenated into the 5 s / 60 s clips.
+
+    python benchmarks/animate.py --json benchmarks/results/animate.json
+    python benchmarks/animate.py --markdown benchmarks/results/animate.json   # the README table
+    python benchmarks/animate.py --markdown benchmarks/results/animate.json --update-readme
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime as _dt
 import json
 import os
+import shutil
+import statistics
 import subprocess
 import sys
 import tempfile
+import time
 from pathlib import Path
+from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANTALK_SHARED", ROOT.parent / "shared"))
-
-MESHES = {
-    "FLAME_sample": "data/meshes/flame/FLAME_sample.ply",
-    "head_scan_47k": "data/meshes/scans/head_scan_47k.obj",
-    "igea_statue_134k": "data/meshes/scans/igea_statue_134k.ply",
-}
+FLAME = SHARED / "data/meshes/flame/FLAME_sample.ply"
 SPEECH = [
     "data/audio/librispeech_198-209-0000.ogg",
     "data/audio/librispeech_3436-172162-0000.ogg",
     "data/audio/librispeech_5703-47212-0000.ogg",
 ]
-
-CHILD = r"""
-import json, resource, sys, time
-import numpy as np
-t0 = time.perf_counter()
-import torch
-torch.set_num_threads(int(sys.argv[4]))
-from scantalk.pipeline import animate
-from scantalk.data.audio import load_audio
-import_s = time.perf_counter() - t0
-mesh, seconds, out = sys.argv[1], float(sys.argv[2]), sys.argv[3]
-clips = [load_audio(p) for p in json.loads(sys.argv[5])]
-wave = np.concatenate(clips)
-while wave.shape[0] < seconds * 16000:
-    wave = np.concatenate([wave, wave])
-wave = wave[: int(seconds * 16000)]
-t1 = time.perf_counter()
-anim = animate(mesh, (wave, 16000))
-t2 = time.perf_counter()
-anim.save(out, overwrite=True)
-t3 = time.perf_counter()
-r = anim.report
-print(json.dumps({
-    "import_s": import_s, "animate_s": t2 - t1, "export_s": t3 - t2,
-    "timings": r["timings"], "frames": anim.num_frames, "vertices": anim.vertices.shape[1],
-    "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-}))
-"""
+README_TEXT = "Put the big map back on the table, please."
+SCANTALK = [sys.executable, "-m", "scantalk"]
+MARK_START = "<!-- animate-benchmark:start -->"
+MARK_END = "<!-- animate-benchmark:end -->"
+#: Targets of issue 10 (seconds or factors), shown beside the measurements.
+TARGETS = {
+    "import": ("<= 0.2 s", lambda r: r["wall_s"] <= 0.2),
+    "help": ("<= 0.3 s", lambda r: r["wall_s"] <= 0.3),
+    "readme_cold": ("<= 15 s", lambda r: r["wall_s"] <= 15.0),
+    "animate_5s_warm": ("<= 0.7x audio", lambda r: r["rtf"] <= 0.7),
+    "animate_60s_warm": ("<= 0.3x audio", lambda r: r["rtf"] <= 0.3),
+}
 
 
-def run_case(mesh: Path, seconds: float, threads: int, cache_dir: Path) -> dict:
-    env = dict(os.environ)
-    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-        env[var] = str(threads)
-    env["SCANTALK_CACHE_DIR"] = str(cache_dir)
-    with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "anim.npz"
-        proc = subprocess.run(
-            [sys.executable, "-c", CHILD, str(mesh), str(seconds), str(out), str(threads),
-             json.dumps([str(SHARED / s) for s in SPEECH])],
-            env=env, capture_output=True, text=True, check=False,
-        )
+def load() -> float:
+    return round(os.getloadavg()[0], 2)
+
+
+def timed_rusage(cmd: list[str], env: dict[str, str], cwd: Path) -> dict[str, Any]:
+    """Run ``cmd`` as a process: wall (spawn to exit), the child's own CPU seconds and peak RSS
+    (``os.wait4``), and its stdout."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen(cmd, env=env, cwd=cwd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out = proc.stdout.read()  # type: ignore[union-attr]
+    err = proc.stderr.read()  # type: ignore[union-attr]
+    _, status, usage = os.wait4(proc.pid, 0)
+    wall = time.perf_counter() - t0
+    proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
-        raise RuntimeError(f"case {mesh.name} {seconds}s failed:\n{proc.stderr[-3000:]}")
-    return json.loads(proc.stdout.strip().splitlines()[-1])
+        raise RuntimeError(f"{' '.join(map(str, cmd))} failed ({proc.returncode}):\n{err.decode()[-3000:]}")
+    return {"wall_s": wall, "cpu_s": usage.ru_utime + usage.ru_stime, "peak_rss_mb": usage.ru_maxrss / 1024.0,
+            "stdout": out.decode(errors="replace")}
+
+
+def repeat(name: str, cmds: list[list[str]], env: dict[str, str], cwd: Path, n: int,
+           fresh_cache: bool = False, audio_s: float | None = None) -> dict[str, Any]:
+    """Median of ``n`` runs of a command sequence (a case; each run's wall is the sum over ``cmds``)."""
+    runs = []
+    before = load()
+    for _ in range(n):
+        e = dict(env)
+        tmp = None
+        if fresh_cache:
+            tmp = tempfile.mkdtemp(prefix="scantalk-cold-")
+            e["SCANTALK_CACHE_DIR"] = tmp
+        try:
+            parts = [timed_rusage(c, e, cwd) for c in cmds]
+        finally:
+            if tmp:
+                shutil.rmtree(tmp, ignore_errors=True)
+        runs.append({"wall_s": sum(p["wall_s"] for p in parts), "cpu_s": sum(p["cpu_s"] for p in parts),
+                     "peak_rss_mb": max(p["peak_rss_mb"] for p in parts), "stdout": parts[-1]["stdout"]})
+    walls = [r["wall_s"] for r in runs]
+    med = runs[walls.index(statistics.median_low(walls))]
+    row: dict[str, Any] = {
+        "case": name, "runs": n, "wall_s": statistics.median(walls), "wall_all_s": walls,
+        "cpu_s": statistics.median(r["cpu_s"] for r in runs), "peak_rss_mb": max(r["peak_rss_mb"] for r in runs),
+        "load_before": before, "load_after": load(), "cache": "cold" if fresh_cache else "warm",
+    }
+    try:
+        doc = json.loads(med["stdout"])
+        row["threads"] = doc.get("runtime", {}).get("threads")
+        row["report"] = {k: doc[k] for k in ("timings", "latency_s", "frames", "windows", "audio_s", "wall_s",
+                                              "setup_s", "compute_s", "threads") if k in doc}
+    except (json.JSONDecodeError, TypeError):
+        pass
+    if audio_s:
+        row["audio_s"] = audio_s
+        row["rtf"] = row["wall_s"] / audio_s
+    rtf = f"  x{row['rtf']:.2f} real time" if audio_s else ""
+    print(f"{name:28s} median {row['wall_s']:7.2f} s of {n} ({', '.join(f'{w:.2f}' for w in walls)}){rtf}"
+          f"  load {before:.2f}->{row['load_after']:.2f}", flush=True)
+    return row
+
+
+def make_audio(work: Path) -> dict[str, Any]:
+    import numpy as np
+    import soundfile as sf
+
+    from scantalk.data.audio import load_audio
+
+    wave = np.concatenate([load_audio(SHARED / s) for s in SPEECH])
+    while wave.shape[0] < 100 * 16000:
+        wave = np.concatenate([wave, wave])
+    sf.write(work / "5s.wav", wave[: 5 * 16000], 16000)
+    sf.write(work / "60s.wav", wave[: 60 * 16000], 16000)
+    clips = work / "clips"
+    clips.mkdir()
+    for i in range(20):
+        sf.write(clips / f"clip{i:02d}.wav", wave[i * 4 * 16000 : (i * 4 + 4) * 16000 + i * 1600], 16000)
+    return {"batch_audio_s": sum(4 + i * 0.1 for i in range(20))}
+
+
+class Busy:
+    """A CPU-bound process (a Python busy loop) for the duration of a ``with`` block."""
+
+    def __enter__(self) -> "Busy":
+        self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+        time.sleep(0.5)
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.proc.kill()
+        self.proc.wait()
+
+
+def run_all(args: argparse.Namespace) -> dict[str, Any]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = str(ROOT / "src") + os.pathsep + env.get("PYTHONPATH", "")
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "SCANTALK_THREADS"):
+        env.pop(var, None)  # the automatic thread choice is part of what is measured
+    work = Path(tempfile.mkdtemp(prefix="scantalk-bench-"))
+    warm_cache = work / "cache"
+    env["SCANTALK_CACHE_DIR"] = str(warm_cache)
+    info = make_audio(work)
+    n, n_long = args.repeats, args.repeats_long
+    only = set(args.only.split(",")) if args.only else None
+    want = lambda key: only is None or key in only  # noqa: E731
+    rows: list[dict[str, Any]] = []
+    anim5 = [*SCANTALK, "animate", str(FLAME), str(work / "5s.wav"), "-o", str(work / "out.npz"), "--overwrite", "--json"]
+    try:
+        if want("import"):
+            rows.append(repeat("import", [[sys.executable, "-c", "import scantalk"]], env, work, n))
+        if want("help"):
+            rows.append(repeat("help", [[*SCANTALK, "--help"]], env, work, n))
+        if want("readme_cold"):
+            readme = [[*SCANTALK, "head", "face.ply", "--overwrite"],
+                      [*SCANTALK, "animate", "face.ply", "--text", README_TEXT, "-o", "talk.mp4", "--overwrite", "--json"]]
+            rows.append(repeat("readme_cold", readme, env, work, n, fresh_cache=True))
+        if want("animate_5s_cold"):
+            rows.append(repeat("animate_5s_cold", [anim5], env, work, n, fresh_cache=True, audio_s=5.0))
+        timed_rusage(anim5, env, work)  # fills the warm cache (Whisper conversion and FLAME's operators)
+        if want("animate_5s_warm"):
+            rows.append(repeat("animate_5s_warm", [anim5], env, work, n, audio_s=5.0))
+        if want("animate_60s_warm"):
+            cmd = [*SCANTALK, "animate", str(FLAME), str(work / "60s.wav"), "-o", str(work / "out60.npz"),
+                   "--overwrite", "--json"]
+            rows.append(repeat("animate_60s_warm", [cmd], env, work, n, audio_s=60.0))
+        if want("batch_20"):
+            out = work / "batch_out"
+            out.mkdir()
+            cmd = [*SCANTALK, "animate", str(FLAME), "--batch", str(work / "clips"), "-o", str(out), "--overwrite",
+                   "--json"]
+            rows.append(repeat("batch_20", [cmd], env, work, n_long, audio_s=info["batch_audio_s"]))
+        if want("stream_60s"):
+            cmd = [*SCANTALK, "stream", str(FLAME), str(work / "60s.wav"), "-o", str(work / "stream.npz"),
+                   "--overwrite", "--json", "--window", str(args.stream_window), "--lookahead", str(args.lookahead)]
+            row = repeat("stream_60s", [cmd], env, work, n_long, audio_s=60.0)
+            row["window_s"], row["lookahead_s"] = args.stream_window, args.lookahead
+            rows.append(row)
+        if want("threads"):
+            for busy in (False, True):
+                for threads in ("1", "2", "auto"):
+                    if threads == "auto" and not busy:
+                        continue
+                    cmd = anim5 + ([] if threads == "auto" else ["--threads", threads])
+                    name = f"threads_{threads}{'_busy' if busy else ''}"
+                    if busy:
+                        with Busy():
+                            row = repeat(name, [cmd], env, work, n_long, audio_s=5.0)
+                    else:
+                        row = repeat(name, [cmd], env, work, n_long, audio_s=5.0)
+                    row["busy"] = busy
+                    rows.append(row)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    for r in rows:
+        if r["case"] in TARGETS:
+            text, ok = TARGETS[r["case"]]
+            r["target"], r["met"] = text, bool(ok(r))
+    return {
+        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "cores": len(os.sched_getaffinity(0)), "cpu": _cpu_name(), "rows": rows,
+    }
+
+
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+LABELS = {
+    "import": "`import scantalk`",
+    "help": "`scantalk --help`",
+    "readme_cold": "README first command (head + animate --text -> mp4), cold cache",
+    "animate_5s_cold": "`animate FLAME_sample.ply 5s.wav -o out.npz`, cold cache",
+    "animate_5s_warm": "`animate FLAME_sample.ply 5s.wav -o out.npz`, warm",
+    "animate_60s_warm": "`animate FLAME_sample.ply 60s.wav -o out.npz`, warm",
+    "batch_20": "`animate FLAME_sample.ply --batch clips/` (20 clips), warm",
+    "stream_60s": "`stream FLAME_sample.ply 60s.wav` (real-time input), warm",
+    "threads_1": "5 s warm, `--threads 1`",
+    "threads_2": "5 s warm, `--threads 2`",
+    "threads_1_busy": "5 s warm, `--threads 1`, beside a busy process",
+    "threads_2_busy": "5 s warm, `--threads 2`, beside a busy process",
+    "threads_auto_busy": "5 s warm, automatic threads, beside a busy process",
+}
+
+
+def markdown(doc: dict[str, Any]) -> str:
+    """The README table (and the streaming and thread lines) from the benchmark's JSON."""
+    rows = doc["rows"]
+    out = [
+        f"Measured {doc['date']} on {doc['cores']} cores ({doc['cpu']}), shared with other jobs: the load average "
+        "column is what the machine carried (1-minute average before -> after the case). Whole processes, "
+        "spawn to exit; median of the runs listed.",
+        "",
+        "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | threads | load | target |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+    ]
+    for r in rows:
+        target = "" if "target" not in r else f"{r['target']}: {'met' if r['met'] else 'missed'}"
+        rtf = f"{r['rtf']:.2f}" if "rtf" in r else "-"
+        each = ", ".join(f"{w:.2f}" for w in r["wall_all_s"])
+        out.append(
+            f"| {LABELS.get(r['case'], r['case'])} | {r['runs']} | {r['wall_s']:.2f} ({each}) | {rtf} | "
+            f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {r.get('threads') or r.get('report', {}).get('threads') or '-'} | "
+            f"{r['load_before']:.1f} -> {r['load_after']:.1f} | {target} |"
+        )
+    stream = next((r for r in rows if r["case"] == "stream_60s"), None)
+    if stream and "latency_s" in stream.get("report", {}):
+        lat = stream["report"]["latency_s"]
+        la = stream["lookahead_s"]
+        beyond = lat["max"] - la
+        out += ["", (
+            f"Streaming (60 s of speech read in real time, window {stream['window_s']:g} s, look-ahead {la:g} s): "
+            f"latency audio -> frame mean {lat['mean']:.2f} s, p95 {lat['p95']:.2f} s, max {lat['max']:.2f} s, i.e. "
+            f"{beyond:.2f} s beyond the look-ahead (target <= 0.5 s: {'met' if beyond <= 0.5 else 'missed'}); "
+            f"compute {stream['report'].get('compute_s', float('nan')):.1f} s for 60 s of audio "
+            f"({'sustained real time' if stream['report'].get('compute_s', 1e9) < 60 else 'slower than real time'})."
+        )]
+    th = {r["case"]: r for r in rows if r["case"].startswith("threads_")}
+    lines = []
+    for busy in ("", "_busy"):
+        one, two = th.get(f"threads_1{busy}"), th.get(f"threads_2{busy}")
+        if one and two:
+            ratio = two["wall_s"] / one["wall_s"]
+            lines.append(f"{'beside a busy process' if busy else 'alone'}: 2 threads / 1 thread = {ratio:.2f}")
+    auto = th.get("threads_auto_busy")
+    one = th.get("threads_1_busy")
+    if auto and one:
+        ratio = auto["wall_s"] / one["wall_s"]
+        lines.append(f"automatic choice beside a busy process / 1 thread = {ratio:.2f} "
+                     f"(rule: never more than 1.10: {'met' if ratio <= 1.10 else 'missed'})")
+    if lines:
+        out += ["", "Threads (warm 5 s case): " + "; ".join(lines) + "."]
+    return "\n".join(out)
+
+
+def update_readme(table: str, readme: Path = ROOT / "README.md") -> None:
+    text = readme.read_text()
+    if MARK_START not in text or MARK_END not in text:
+        raise SystemExit(f"{readme}: no {MARK_START} ... {MARK_END} markers")
+    a = text.index(MARK_START) + len(MARK_START)
+    b = text.index(MARK_END)
+    readme.write_text(text[:a] + "\n" + table + "\n" + text[b:])
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=None, help="write the results here")
-    ap.add_argument("--threads", type=int, default=2, help="BLAS/torch threads (default 2)")
-    ap.add_argument("--quick", action="store_true", help="only the 5 s cases on FLAME and the 47k scan")
-    ap.add_argument("--cases", default=None,
-                    help="comma-separated MESH:SECONDS pairs, e.g. FLAME_sample:60,head_scan_47k:5 "
-                         f"(meshes: {', '.join(MESHES)}); default: every mesh at 5 and 60 s")
+    ap.add_argument("--markdown", type=Path, default=None, help="print the README table of this JSON and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --markdown: replace the README's table")
+    ap.add_argument("--repeats", type=int, default=3, help="runs per case (median; default 3)")
+    ap.add_argument("--repeats-long", type=int, default=1, help="runs of the batch, stream and thread cases")
+    ap.add_argument("--only", default=None, help=f"comma-separated cases ({', '.join(LABELS)}; threads = all thread cases)")
+    ap.add_argument("--stream-window", type=float, default=1.5, help="stream window in seconds (default 1.5)")
+    ap.add_argument("--lookahead", type=float, default=0.5, help="stream look-ahead in seconds (default 0.5)")
     args = ap.parse_args()
-    if not SHARED.exists():
-        print(f"needs {SHARED} (real meshes and speech); skipping", file=sys.stderr)
+    if args.markdown:
+        table = markdown(json.loads(args.markdown.read_text()))
+        print(table)
+        if args.update_readme:
+            update_readme(table)
         return 0
-    if args.cases:
-        plan = [(c.split(":")[0], float(c.split(":")[1])) for c in args.cases.split(",")]
-    else:
-        durations = [5.0] if args.quick else [5.0, 60.0]
-        meshes = list(MESHES)[:2] if args.quick else list(MESHES)
-        plan = [(m, d) for m in meshes for d in durations]
-    cases = []
-    seen: set[str] = set()
-    with tempfile.TemporaryDirectory() as cache:
-        for name, seconds in plan:
-            rel = MESHES[name]
-            cold = name not in seen
-            seen.add(name)
-            r = run_case(SHARED / rel, seconds, args.threads, Path(cache))
-            t = r["timings"]
-            row = {
-                "mesh": name, "vertices": r["vertices"], "audio_s": seconds, "frames": r["frames"],
-                "threads": args.threads, "total_s": r["animate_s"] + r["export_s"],
-                "operators_s": t.get("operators_s"), "mesh_encoder_s": t.get("mesh_encoder_s"),
-                "audio_encoder_s": t.get("audio_encoder_s"), "decoder_s": t.get("decoder_s"),
-                "other_s": r["animate_s"] - sum(t.get(k, 0.0) for k in
-                                                ("operators_s", "mesh_encoder_s", "audio_encoder_s", "decoder_s")),
-                "export_npz_s": r["export_s"], "import_s": r["import_s"],
-                "real_time_factor": (r["animate_s"] + r["export_s"]) / seconds,
-                "peak_rss_mb": r["peak_rss_mb"],
-                "operator_cache": "cold" if cold else "warm",
-            }
-            cases.append(row)
-            print(
-                f"{name:18s} V={row['vertices']:6d} audio={seconds:5.0f}s T={row['frames']:5d} "
-                f"total={row['total_s']:7.2f}s (ops {row['operators_s']:.2f}, mesh-enc {row['mesh_encoder_s']:.2f}, "
-                f"audio {row['audio_encoder_s']:.2f}, dec {row['decoder_s']:.2f}, other {row['other_s']:.2f}, "
-                f"npz {row['export_npz_s']:.2f}) RTF={row['real_time_factor']:.2f} peak={row['peak_rss_mb']:.0f} MB "
-                f"[{row['operator_cache']} cache]",
-                flush=True,
-            )
+    if not SHARED.exists():
+        print(f"needs {SHARED} (the FLAME mesh and LibriSpeech audio); skipping", file=sys.stderr)
+        return 0
+    doc = run_all(args)
+    for r in doc["rows"]:
+        r.pop("stdout", None)
     if args.json:
-        args.json.write_text(json.dumps({"cases": cases}, indent=2))
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(doc, indent=2))
+    print(markdown(doc))
     return 0
 
 

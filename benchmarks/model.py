@@ -6,12 +6,13 @@ Cases (each in its own subprocess, so peak RSS is clean; 3 s of audio = 89 frame
 
 * FLAME_sample (5,023 v) and thanos (10,229 v), 1 and 2 torch threads: inference time and peak
   RSS of our model (HuBERT-base-sized audio encoder with random weights, no download; operators
-  precomputed, not timed) and, on the 5k mesh, of a baseline that evaluates the SAME weights the
-  published way (decoder with dense (T, V, V) operators broadcast over the frames, README of the
+  precomputed, not timed), on the 5k mesh also of the embedded default model (Whisper tiny.en) and
+  of a baseline that evaluates the SAME weights the published way (decoder with dense (T, V, V) operators broadcast over the frames, README of the
   parity vectors, section 2); a training step (forward + backward, decoder activation checkpointing).
 * the 47k-vertex raw head scan: repair (drop debris / unreferenced vertices) + operators + inference.
 
-Also reports the arithmetic floor: the decoder's FLOPs per frame (``DiffusionNet.flops_per_item``)
+Ours, the default model and the dense baseline all get the same warm-up (a 0.5 s run) and the
+best of the same number of repetitions (2). Also reports the arithmetic floor: the decoder's FLOPs per frame (``DiffusionNet.flops_per_item``)
 and the time it would take at the measured SGEMM rate of this machine.
 
 JSON: ``{"cases": [{"mesh", "vertices", "frames", "threads", "ours_s", "baseline_s",
@@ -224,10 +225,22 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
                 disp = _dense_reference_decode(model.decoder, geom, lat, surf)
                 return tmpl[None] + disp, (geom, lat, disp)
 
-            res["baseline_s"], (out, (geom, lat, d_ref)) = _best(baseline, 1)
+            # the same warm-up and repetitions as ours (a short run first, then best of `repeats`)
+            _dense_reference_decode(model.decoder, model.encode_mesh(tmpl, ops),
+                                    model.encode_audio(wav[None, :8000], 8)[0], surf)
+            res["baseline_s"], (out, (geom, lat, d_ref)) = _best(baseline, repeats)
             d_ours = model.decode(geom, lat, ops)  # displacements compared before adding the template
             res["baseline_vs_ours_max_rel_diff"] = float((d_ref - d_ours).abs().max() / d_ref.abs().max())
         res["baseline_peak_rss_mb"] = _peak_rss_mb()
+    elif kind == "default":
+        from scantalk.assets import default_model_path
+        from scantalk.nn.checkpoint import load_model
+
+        model = load_model(default_model_path())  # Whisper tiny.en (our encoder) + the shipped weights
+        model.predict(tmpl, wav[:8000], ops, fps=FPS)  # warm-up
+        res["default_s"], out = _best(lambda: model.predict(tmpl, wav, ops, fps=FPS), repeats)
+        res["default_peak_rss_mb"] = _peak_rss_mb()
+        res["default_output_finite"] = bool(torch.isfinite(out).all())
     elif kind == "train":
         model = _model(checkpoint_decoder=True).train()
         target = tmpl[None].expand(frames, -1, -1) + 1e-3
@@ -289,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     threads_list = [1] if args.quick else [1, 2]
     meshes = ["FLAME_sample"] if args.quick else ["FLAME_sample", "thanos", "head_scan_47k"]
-    repeats = 1 if args.quick else 2
+    repeats = 2
     import tempfile
 
     from scantalk.nn.diffusion_net import DiffusionNet
@@ -327,9 +340,14 @@ def main(argv: list[str] | None = None) -> int:
             row.update(_child({**spec, "kind": "ours", "repeats": repeats}))
             if mesh == "FLAME_sample":
                 print(f"[{mesh}, {threads} thread(s)] dense baseline ...", file=sys.stderr, flush=True)
-                b = _child({**spec, "kind": "baseline"})
+                b = _child({**spec, "kind": "baseline", "repeats": repeats})
                 row.update({k: v for k, v in b.items() if k.startswith("baseline")})
                 row["speedup"] = row["baseline_s"] / row["ours_s"]
+            if mesh == "FLAME_sample":
+                print(f"[{mesh}, {threads} thread(s)] default model (Whisper tiny.en) ...", file=sys.stderr, flush=True)
+                d = _child({**spec, "kind": "default", "repeats": repeats})
+                row.update({k: v for k, v in d.items() if k.startswith("default")})
+            row["load_average"] = os.getloadavg()[0]
             if mesh != "head_scan_47k" and not args.quick:
                 print(f"[{mesh}, {threads} thread(s)] training step ...", file=sys.stderr, flush=True)
                 t = _child({**spec, "kind": "train", "repeats": 1})
@@ -358,13 +376,14 @@ def _fmt(x: Any, spec: str = ".2f") -> str:
 
 def _print_table(r: dict[str, Any]) -> None:
     print("| mesh | V | T | threads | ours s | RSS MB | dense baseline s | RSS MB | speed-up | decoder ms/frame "
-          "| audio s | train step s | train RSS MB |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+          "| audio s | default model s | train step s | train RSS MB | load |")
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for c in r["cases"]:
         print(f"| {c['mesh']} | {c['vertices']} | {c['frames']} | {c['threads']} | {_fmt(c['ours_s'])} | "
               f"{_fmt(c['ours_peak_rss_mb'], '.0f')} | {_fmt(c['baseline_s'])} | {_fmt(c['baseline_peak_rss_mb'], '.0f')} | "
               f"{_fmt(c.get('speedup'), '.1f')} | {_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | "
-              f"{_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} |")
+              f"{_fmt(c.get('default_s'))} | {_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
+              f"{_fmt(c.get('load_average'), '.1f')} |")
     print(f"\ndecoder floor: {r['floor_gflop_per_frame']:.3f} GFLOP/frame (dense baseline "
           f"{r['dense_baseline_gflop_per_frame']:.1f}); SGEMM {r['sgemm_gflops']} GFLOP/s -> floor "
           f"{ {k: round(v, 2) for k, v in r['floor_ms_per_frame'].items()} } ms/frame")

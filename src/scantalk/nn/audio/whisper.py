@@ -208,9 +208,12 @@ class WhisperScanTalkEncoder(AudioEncoder):
 
 def _with_weights(dims: WhisperDims, cfg: AudioEncoderConfig, state: Mapping[str, torch.Tensor],
                   source: str) -> WhisperScanTalkEncoder:
-    """An encoder whose parameters ARE ``state``'s tensors (built on the meta device: no random init)."""
-    with torch.device("meta"):
-        enc = WhisperScanTalkEncoder(dims, cfg)
+    """An encoder whose parameters ARE ``state``'s tensors (assigned, not copied).
+
+    (Building on the meta device would skip the random initialisation, but its device context
+    imports torch's decomposition tables, which costs more than the initialisation.)
+    """
+    enc = WhisperScanTalkEncoder(dims, cfg)
     try:
         enc.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as exc:
