@@ -141,12 +141,12 @@ def make_audio(work: Path) -> dict[str, Any]:
 class Busy:
     """A CPU-bound process (a Python busy loop) for the duration of a ``with`` block."""
 
-    def __enter__(self) -> "Busy":
+    def __enter__(self) -> Busy:
         self.proc = subprocess.Popen([sys.executable, "-c", "while True: pass"])
         time.sleep(0.5)
         return self
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.proc.kill()
         self.proc.wait()
 
@@ -162,7 +162,7 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
     info = make_audio(work)
     n, n_long = args.repeats, args.repeats_long
     only = set(args.only.split(",")) if args.only else None
-    want = lambda key: only is None or key in only  # noqa: E731
+    want = lambda key: only is None or key in only
     rows: list[dict[str, Any]] = []
     anim5 = [*SCANTALK, "animate", str(FLAME), str(work / "5s.wav"), "-o", str(work / "out.npz"), "--overwrite", "--json"]
     try:
@@ -216,7 +216,7 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
             text, ok = TARGETS[r["case"]]
             r["target"], r["met"] = text, bool(ok(r))
     return {
-        "date": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "cores": len(os.sched_getaffinity(0)), "cpu": _cpu_name(), "rows": rows,
     }
 

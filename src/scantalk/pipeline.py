@@ -23,6 +23,7 @@ import numpy as np
 
 from scantalk.animation import Animation
 from scantalk.constants import SAMPLE_RATE
+from scantalk.cost import estimate_cost
 from scantalk.errors import ConfigError, MeshError
 from scantalk.nn.inference import model_operators, predict_displacements
 from scantalk.runtime import apply_threads
@@ -31,23 +32,6 @@ log = logging.getLogger(__name__)
 
 #: The default guard against meshes that would take very long on a CPU.
 DEFAULT_MAX_VERTICES = 250_000
-
-
-def estimate_cost(num_vertices: int, num_frames: int, threads: int = 2) -> dict[str, float]:
-    """Rough time (s) and memory (MB) of inference, measured on 2 CPU cores.
-
-    Linear in V and T: about 2.5 us per vertex-frame in the decoder on one core at width 32,
-    and about 0.25 KB per vertex-frame of activations in a 16-frame chunk plus the output.
-    """
-    vf = float(num_vertices) * float(num_frames)
-    seconds = 2.5e-6 * vf / max(1, min(threads, 2)) + 1.0e-4 * num_vertices + 2.0
-    memory_mb = (
-        num_vertices * 16 * 32 * 4 * 12 / 1e6  # one decoder chunk of activations
-        + num_vertices * 128 * 8 * 3 / 1e6  # eigenbasis (float64 + float32 copies)
-        + vf * 3 * 4 * 2 / 1e6  # displacements + output
-        + 600.0  # interpreter, torch, audio encoder
-    )
-    return {"seconds": seconds, "memory_mb": memory_mb}
 
 
 def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.ndarray, str | None]:
@@ -153,8 +137,9 @@ def prepare_face(
         est = estimate_cost(work.num_vertices, int(duration_s * fps))
         raise MeshError(
             f"{user_mesh.name}: {work.num_vertices} vertices is above --max-vertices {max_vertices}; "
-            f"this run would take about {est['seconds']:.0f} s and {est['memory_mb'] / 1024:.1f} GB on 2 CPU "
-            "cores. Decimate the mesh, or raise --max-vertices if you have the time and memory."
+            f"this run would take about {est['seconds']:.0f} s and {est['memory_mb'] / 1024:.1f} GB with "
+            f"{est['threads']} thread(s) at the current load ({est['load']:.1f}). Decimate the mesh, or raise "
+            "--max-vertices if you have the time and memory."
         )
     align = estimate_alignment(
         work.vertices, work.faces, scale=scale, units=units, up=up, forward=forward,

@@ -36,7 +36,13 @@ import numpy as np
 from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import AudioError, ConfigError
 from scantalk.frames import num_frames
-from scantalk.nn.inference import blend_weights, merge_threshold, predict_window, window_frames, window_samples
+from scantalk.nn.inference import (
+    blend_weights,
+    merge_threshold,
+    predict_window,
+    window_frames,
+    window_samples,
+)
 from scantalk.pipeline import PreparedFace, prepare_face, resolve_model
 from scantalk.runtime import apply_threads
 

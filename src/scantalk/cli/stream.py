@@ -12,7 +12,11 @@ import json
 import sys
 from pathlib import Path
 
-from scantalk.cli.animate import _check_output, add_alignment_arguments, alignment_options
+from scantalk.cli.animate import (
+    _check_output,
+    add_alignment_arguments,
+    alignment_options,
+)
 from scantalk.errors import ConfigError
 
 

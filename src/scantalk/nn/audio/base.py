@@ -8,7 +8,11 @@ import torch
 from torch import nn
 
 from scantalk.nn.audio.config import AudioEncoderConfig
-from scantalk.nn.audio.frames import check_inputs, interpolate_frames, normalize_waveform
+from scantalk.nn.audio.frames import (
+    check_inputs,
+    interpolate_frames,
+    normalize_waveform,
+)
 
 __all__ = ["AudioEncoder"]
 
@@ -70,7 +74,7 @@ class AudioEncoder(nn.Module):
         if mode == "all":
             super().train(False)
 
-    def train(self, mode: bool = True) -> "AudioEncoder":
+    def train(self, mode: bool = True) -> AudioEncoder:
         """As nn.Module.train, except that a fully frozen encoder (freeze="all") stays in eval mode."""
         return super().train(bool(mode) and self.audio_config.freeze != "all")
 

@@ -5,12 +5,13 @@ from __future__ import annotations
 import copy
 import dataclasses
 import json
+from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, Mapping
+from typing import Any
 
 from scantalk.errors import ConfigError
 
-__all__ = ["KINDS", "FREEZE_MODES", "DEFAULT_PRETRAINED", "WHISPER_OFFLINE_NAMES", "AudioEncoderConfig"]
+__all__ = ["DEFAULT_PRETRAINED", "FREEZE_MODES", "KINDS", "WHISPER_OFFLINE_NAMES", "AudioEncoderConfig"]
 
 KINDS = ("hubert", "wav2vec2", "wavlm", "whisper", "mel")
 FREEZE_MODES = ("cnn", "all", "none")
@@ -102,7 +103,7 @@ class AudioEncoderConfig:
         return self.kind != "whisper" if self.normalize is None else self.normalize
 
     @classmethod
-    def paper_default(cls, kind: str = "hubert", **changes: Any) -> "AudioEncoderConfig":
+    def paper_default(cls, kind: str = "hubert", **changes: Any) -> AudioEncoderConfig:
         """The kind with its usual pretrained weights (:data:`DEFAULT_PRETRAINED`)."""
         return cls(kind=kind, pretrained=DEFAULT_PRETRAINED.get(kind), **changes)
 
@@ -113,7 +114,7 @@ class AudioEncoderConfig:
         return d
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> "AudioEncoderConfig":
+    def from_dict(cls, data: Mapping[str, Any]) -> AudioEncoderConfig:
         """Build from :meth:`to_dict` output; unknown keys raise ConfigError."""
         if not isinstance(data, Mapping):
             raise ConfigError(f"audio encoder config must be a dict, got {type(data).__name__}")

@@ -10,7 +10,14 @@ import dataclasses
 from typing import Any, ClassVar
 
 import torch
-from transformers import HubertConfig, HubertModel, Wav2Vec2Config, Wav2Vec2Model, WavLMConfig, WavLMModel
+from transformers import (
+    HubertConfig,
+    HubertModel,
+    Wav2Vec2Config,
+    Wav2Vec2Model,
+    WavLMConfig,
+    WavLMModel,
+)
 
 from scantalk.errors import ConfigError, ScanTalkError
 from scantalk.nn.audio.base import AudioEncoder

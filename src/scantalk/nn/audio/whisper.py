@@ -20,9 +20,10 @@ only for that case.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar
 
 import torch
 import torch.nn.functional as F
@@ -73,7 +74,7 @@ class WhisperDims:
             )
 
     @classmethod
-    def from_hf_config(cls, hf_config: Mapping[str, Any]) -> "WhisperDims":
+    def from_hf_config(cls, hf_config: Mapping[str, Any]) -> WhisperDims:
         """From ``transformers.WhisperConfig`` keyword arguments; keys about the decoder or the
         tokenizer (which this encoder has no use for) are ignored."""
         act = hf_config.get("activation_function", "gelu")

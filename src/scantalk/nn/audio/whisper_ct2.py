@@ -38,16 +38,16 @@ from scantalk.atomic import atomic_path
 from scantalk.errors import CheckpointError
 
 __all__ = [
-    "CT2Model",
-    "read_ct2_model",
-    "whisper_encoder_config_from_ct2",
-    "ct2_to_whisper_encoder_state_dict",
-    "default_whisper_model_dir",
-    "load_whisper_encoder_weights",
-    "file_sha256",
     "PINNED_PACKAGE",
     "PINNED_SHA256",
+    "CT2Model",
+    "ct2_to_whisper_encoder_state_dict",
+    "default_whisper_model_dir",
+    "file_sha256",
+    "load_whisper_encoder_weights",
+    "read_ct2_model",
     "scantalk_cache_dir",
+    "whisper_encoder_config_from_ct2",
 ]
 
 log = logging.getLogger(__name__)
