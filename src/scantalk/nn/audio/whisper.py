@@ -93,14 +93,14 @@ class WhisperDims:
 class WhisperAttention(nn.Module):
     """Multi-head self-attention without a mask; ``k_proj`` has no bias (as Whisper)."""
 
-    def __init__(self, dim: int, heads: int, dropout: float) -> None:
+    def __init__(self, dim: int, heads: int, dropout: float, device: torch.device | str | None = None) -> None:
         super().__init__()
         self.heads = heads
         self.dropout = dropout
-        self.k_proj = nn.Linear(dim, dim, bias=False)
-        self.v_proj = nn.Linear(dim, dim)
-        self.q_proj = nn.Linear(dim, dim)
-        self.out_proj = nn.Linear(dim, dim)
+        self.k_proj = nn.Linear(dim, dim, bias=False, device=device)
+        self.v_proj = nn.Linear(dim, dim, device=device)
+        self.q_proj = nn.Linear(dim, dim, device=device)
+        self.out_proj = nn.Linear(dim, dim, device=device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         b, t, d = x.shape
@@ -115,14 +115,14 @@ class WhisperAttention(nn.Module):
 class WhisperEncoderLayer(nn.Module):
     """Pre-norm transformer layer: ``x + Attn(LN(x))`` then ``x + FC2(GELU(FC1(LN(x))))``."""
 
-    def __init__(self, dims: WhisperDims) -> None:
+    def __init__(self, dims: WhisperDims, device: torch.device | str | None = None) -> None:
         super().__init__()
         d = dims.d_model
-        self.self_attn = WhisperAttention(d, dims.encoder_attention_heads, dims.attention_dropout)
-        self.self_attn_layer_norm = nn.LayerNorm(d)
-        self.fc1 = nn.Linear(d, dims.encoder_ffn_dim)
-        self.fc2 = nn.Linear(dims.encoder_ffn_dim, d)
-        self.final_layer_norm = nn.LayerNorm(d)
+        self.self_attn = WhisperAttention(d, dims.encoder_attention_heads, dims.attention_dropout, device)
+        self.self_attn_layer_norm = nn.LayerNorm(d, device=device)
+        self.fc1 = nn.Linear(d, dims.encoder_ffn_dim, device=device)
+        self.fc2 = nn.Linear(dims.encoder_ffn_dim, d, device=device)
+        self.final_layer_norm = nn.LayerNorm(d, device=device)
         self.dropout = dims.dropout
         self.activation_dropout = dims.activation_dropout
 
@@ -146,17 +146,18 @@ class WhisperScanTalkEncoder(AudioEncoder):
     #: windows encoded per batch (bounds the attention memory for long audio)
     window_batch: int = 4
 
-    def __init__(self, dims: WhisperDims | None = None, audio_config: AudioEncoderConfig | None = None) -> None:
+    def __init__(self, dims: WhisperDims | None = None, audio_config: AudioEncoderConfig | None = None,
+                 device: torch.device | str | None = None) -> None:
         super().__init__()
         self.config = dims if dims is not None else WhisperDims()
         self.audio_config = audio_config or AudioEncoderConfig(kind="whisper")
         c = self.config
-        self.conv1 = nn.Conv1d(c.num_mel_bins, c.d_model, kernel_size=3, padding=1)
-        self.conv2 = nn.Conv1d(c.d_model, c.d_model, kernel_size=3, stride=2, padding=1)
-        self.embed_positions = nn.Embedding(c.max_source_positions, c.d_model)
+        self.conv1 = nn.Conv1d(c.num_mel_bins, c.d_model, kernel_size=3, padding=1, device=device)
+        self.conv2 = nn.Conv1d(c.d_model, c.d_model, kernel_size=3, stride=2, padding=1, device=device)
+        self.embed_positions = nn.Embedding(c.max_source_positions, c.d_model, device=device)
         self.embed_positions.requires_grad_(False)
-        self.layers = nn.ModuleList([WhisperEncoderLayer(c) for _ in range(c.encoder_layers)])
-        self.layer_norm = nn.LayerNorm(c.d_model)
+        self.layers = nn.ModuleList([WhisperEncoderLayer(c, device) for _ in range(c.encoder_layers)])
+        self.layer_norm = nn.LayerNorm(c.d_model, device=device)
         self._apply_freeze()
 
     @property
@@ -209,12 +210,9 @@ class WhisperScanTalkEncoder(AudioEncoder):
 
 def _with_weights(dims: WhisperDims, cfg: AudioEncoderConfig, state: Mapping[str, torch.Tensor],
                   source: str) -> WhisperScanTalkEncoder:
-    """An encoder whose parameters ARE ``state``'s tensors (assigned, not copied).
-
-    (Building on the meta device would skip the random initialisation, but its device context
-    imports torch's decomposition tables, which costs more than the initialisation.)
-    """
-    enc = WhisperScanTalkEncoder(dims, cfg)
+    """An encoder whose parameters ARE ``state``'s tensors: built on the meta device (no random
+    initialisation, which costs more than reading the weights) and loaded by assignment (no copy)."""
+    enc = WhisperScanTalkEncoder(dims, cfg, device="meta")
     try:
         enc.load_state_dict(state, strict=True, assign=True)
     except RuntimeError as exc:
