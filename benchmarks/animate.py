@@ -138,6 +138,22 @@ def make_audio(work: Path) -> dict[str, Any]:
     return {"batch_audio_s": sum(4 + i * 0.1 for i in range(20))}
 
 
+def stream_difference(stream_npz: Path, offline_npz: Path, mesh: Path) -> dict[str, float]:
+    """How far the stream's frames are from the offline (20 s windows) result, in mm, beside the motion."""
+    import numpy as np
+
+    from scantalk.export import read_npz
+    from scantalk.geometry.io import read_mesh
+
+    a, b = read_npz(stream_npz).vertices, read_npz(offline_npz).vertices
+    rest = read_mesh(mesh).vertices.astype(np.float32)[None]
+    n = min(a.shape[0], b.shape[0])
+    d = np.linalg.norm(a[:n] - b[:n], axis=-1) * 1000.0
+    motion = np.linalg.norm(b[:n] - rest, axis=-1) * 1000.0
+    return {"max_mm": float(d.max()), "mean_mm": float(d.mean()), "offline_motion_mean_mm": float(motion.mean()),
+            "offline_motion_max_mm": float(motion.max())}
+
+
 class Busy:
     """A CPU-bound process (a Python busy loop) for the duration of a ``with`` block."""
 
@@ -194,6 +210,8 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
                    "--overwrite", "--json", "--window", str(args.stream_window), "--lookahead", str(args.lookahead)]
             row = repeat("stream_60s", [cmd], env, work, n_long, audio_s=60.0)
             row["window_s"], row["lookahead_s"] = args.stream_window, args.lookahead
+            if (work / "out60.npz").is_file():
+                row["vs_offline"] = stream_difference(work / "stream.npz", work / "out60.npz", FLAME)
             rows.append(row)
         if want("threads"):
             for busy in (False, True):
@@ -277,9 +295,16 @@ def markdown(doc: dict[str, Any]) -> str:
             f"Streaming (60 s of speech read in real time, window {stream['window_s']:g} s, look-ahead {la:g} s): "
             f"latency audio -> frame mean {lat['mean']:.2f} s, p95 {lat['p95']:.2f} s, max {lat['max']:.2f} s, i.e. "
             f"{beyond:.2f} s beyond the look-ahead (target <= 0.5 s: {'met' if beyond <= 0.5 else 'missed'}); "
-            f"compute {stream['report'].get('compute_s', float('nan')):.1f} s for 60 s of audio "
-            f"({'sustained real time' if stream['report'].get('compute_s', 1e9) < 60 else 'slower than real time'})."
+            f"compute {stream['report'].get('compute_s', float('nan')):.1f} s for 60 s of audio; mean latency of the "
+            f"first 10 s {lat.get('first_10s_mean', float('nan')):.2f} s, of the last 10 s "
+            f"{lat.get('last_10s_mean', float('nan')):.2f} s "
+            f"({'sustained real time' if lat.get('last_10s_mean', 1e9) <= lat.get('first_10s_mean', 0) + 0.5 else 'falling behind: not real time'})."
         )]
+        if "vs_offline" in stream:
+            d = stream["vs_offline"]
+            out[-1] += (f" Difference from the offline result (20 s windows): mean {d['mean_mm']:.3f} mm, max "
+                        f"{d['max_mm']:.3f} mm, beside an offline motion of mean {d['offline_motion_mean_mm']:.3f} mm, "
+                        f"max {d['offline_motion_max_mm']:.3f} mm from the neutral face.")
     th = {r["case"]: r for r in rows if r["case"].startswith("threads_")}
     lines = []
     for busy in ("", "_busy"):

@@ -17,7 +17,7 @@ Input: :meth:`FaceStream.feed` takes float chunks at the declared ``sample_rate`
 ((n,) for mono or (n, channels)); other rates are resampled (soxr, streaming); a chunk whose
 channel count differs from the declared one is an AudioError. :func:`pcm_chunks` reads raw PCM
 (s16le or f32le) from a binary stream with a stall timeout (an AudioError, never a hang);
-:func:`file_chunks` reads a file paced in real time; :func:`microphone_chunks` records with
+:func:`file_chunks` reads a file paced in real time (with each chunk's due time on the real-time clock); :func:`microphone_chunks` records with
 ``sounddevice`` when it is installed.
 """
 
@@ -355,8 +355,14 @@ def pcm_chunks(stream: BinaryIO, *, channels: int = 1, dtype: str = "s16le", chu
             yield (a.astype(np.float32) / 32768.0) if dt.kind == "i" else a.astype(np.float32)
 
 
-def file_chunks(path: str | Path, *, chunk_s: float = 0.1, realtime: bool = True) -> tuple[int, int, Iterator[np.ndarray]]:
-    """(sample_rate, channels, chunks) of an audio file, read at real-time pace when ``realtime``."""
+def file_chunks(path: str | Path, *, chunk_s: float = 0.1,
+                realtime: bool = True) -> tuple[int, int, Iterator[tuple[np.ndarray, float]]]:
+    """(sample_rate, channels, chunks) of an audio file; each chunk is ((n, channels) float32, arrival).
+
+    ``arrival`` is the perf_counter time at which the chunk's last sample is due on the real-time
+    clock that starts with the first chunk: with ``realtime`` the reader waits for it, and a consumer
+    that falls behind still measures its latency against the clock, not against its own reads.
+    """
     import soundfile as sf
 
     try:
@@ -365,16 +371,17 @@ def file_chunks(path: str | Path, *, chunk_s: float = 0.1, realtime: bool = True
         raise AudioError(f"{path}: cannot read audio ({exc})") from None
     sr, ch = int(info.samplerate), int(info.channels)
 
-    def gen() -> Iterator[np.ndarray]:
+    def gen() -> Iterator[tuple[np.ndarray, float]]:
         start = time.perf_counter()
         done = 0
         for block in sf.blocks(str(path), blocksize=max(1, int(chunk_s * sr)), dtype="float32", always_2d=True):
             done += block.shape[0]
+            due = start + done / sr
             if realtime:
-                wait = start + done / sr - time.perf_counter()
+                wait = due - time.perf_counter()
                 if wait > 0:
                     time.sleep(wait)
-            yield block
+            yield block, (due if realtime else time.perf_counter())
 
     return sr, ch, gen()
 

@@ -103,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
     try:
         try:
             for chunk in chunks:
-                stream.feed(chunk)
+                if isinstance(chunk, tuple):  # a file: (block, due time on the real-time clock)
+                    stream.feed(chunk[0], arrival_time=chunk[1])
+                else:
+                    stream.feed(chunk)
         except KeyboardInterrupt:
             pass  # Ctrl-C ends a microphone stream: flush what arrived
         finally:
@@ -114,7 +117,10 @@ def run(args: argparse.Namespace) -> int:
     lat = stream.stats.latencies()
     summary = {
         "frames": int(lat.shape[0]), "fps": args.fps, "window_s": args.window, "lookahead_s": args.lookahead,
-        "latency_s": {"mean": float(lat.mean()), "p95": float(np.percentile(lat, 95)), "max": float(lat.max())},
+        "latency_s": {"mean": float(lat.mean()), "p95": float(np.percentile(lat, 95)), "max": float(lat.max()),
+                      # sustained real time: the latency of the last 10 s is no larger than that of the first 10 s
+                      "first_10s_mean": float(lat[: int(10 * args.fps)].mean()),
+                      "last_10s_mean": float(lat[-int(10 * args.fps):].mean())},
         "compute_s": stream.stats.compute_s, "windows": stream.stats.windows, "threads": stream.plan.threads,
     }
     if args.output is not None:
