@@ -82,13 +82,16 @@ class PreparedFace:
             self.operators = model_operators(model, self.template, self.work.faces)
         return self.operators
 
-    def to_user(self, disp: np.ndarray) -> np.ndarray:
-        """(T, V_work, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame."""
+    def to_user(self, disp: np.ndarray, *, check: bool = True) -> np.ndarray:
+        """(T, V_work, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame.
+
+        ``check=False`` when the caller validates the result itself (:meth:`Animation.checked`).
+        """
         disp_user = self.align.alignment.displacement_to_user(disp).astype(np.float32)
         if self.fixed is not None:
             disp_user = self.fixed.lift(disp_user)
         vertices = self.user_mesh.vertices.astype(np.float32)[None] + disp_user
-        if not np.isfinite(vertices).all():
+        if check and not np.isfinite(vertices).all():
             raise MeshError(f"{self.user_mesh.name}: the model produced non-finite vertices; please report this")
         return vertices
 
@@ -253,7 +256,7 @@ def animate(
         window_s=window_s, overlap_s=overlap_s, progress=progress,
     )
     timings["operators_s"] = t_ops
-    vertices = face.to_user(disp)
+    vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check
     timings["total_s"] = time.perf_counter() - t_start
     report["timings"] = timings
     report["output"] = {"frames": int(vertices.shape[0]), "fps": fps, "vertices": int(vertices.shape[1])}
