@@ -89,8 +89,10 @@ def fit(rows: list[dict]) -> dict:
     per_window = float(np.mean([r["aud_cpu_s"] / max(1.0, r["timings"]["windows"]) for r in rows]))
     a = np.stack([np.ones_like(v), v, vt], 1)
     mem = np.linalg.lstsq(a, [r["peak_rss_mb"] for r in rows], rcond=None)[0]
+    windows = np.array([max(1.0, r["timings"]["windows"]) for r in rows])
+    resid = np.array([r["cpu_s"] for r in rows]) - per_vertex * v - per_vertex_frame * vt - per_window * windows
     return {
-        "cpu_fixed_s": 3.0,  # interpreter, torch, model loading on one quiet core (see README start-up rows)
+        "cpu_fixed_s": float(max(resid.mean(), 0.0)),  # what the per-size terms leave over, on average
         "cpu_per_vertex_s": per_vertex,
         "cpu_per_vertex_frame_s": per_vertex_frame,
         "cpu_per_window_s": per_window,
