@@ -8,7 +8,7 @@ writing); CPU time and peak RSS come from ``os.wait4``. Cases (the default model
 * the README's first command (``scantalk head`` + ``scantalk animate --text ... -o talk.mp4``) with
   a COLD cache (a fresh ``SCANTALK_CACHE_DIR``: Whisper conversion and operators included);
 * ``scantalk animate FLAME_sample.ply 5s.wav -o out.npz`` cold and warm, and 60 s of speech warm;
-* a folder of 20 clips (``--batch``), one process;
+* a folder of 20 clips of 2-3.9 s (``--batch``), one process;
 * ``scantalk stream`` of 60 s of speech read in real time (latency audio in -> frame out);
 * threads: the warm 5 s case with ``--threads 1`` and ``--threads 2``, alone and beside a
   CPU-bound process (a busy loop), and with the automatic choice beside it.
@@ -133,9 +133,9 @@ def make_audio(work: Path) -> dict[str, Any]:
     sf.write(work / "60s.wav", wave[: 60 * 16000], 16000)
     clips = work / "clips"
     clips.mkdir()
-    for i in range(20):
-        sf.write(clips / f"clip{i:02d}.wav", wave[i * 4 * 16000 : (i * 4 + 4) * 16000 + i * 1600], 16000)
-    return {"batch_audio_s": sum(4 + i * 0.1 for i in range(20))}
+    for i in range(20):  # 20 clips of 2.0-3.9 s
+        sf.write(clips / f"clip{i:02d}.wav", wave[i * 4 * 16000 : i * 4 * 16000 + 32000 + i * 1600], 16000)
+    return {"batch_audio_s": sum(2.0 + i * 0.1 for i in range(20))}
 
 
 def stream_difference(stream_npz: Path, offline_npz: Path, mesh: Path) -> dict[str, float]:
