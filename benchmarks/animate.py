@@ -13,8 +13,8 @@ writing); CPU time and peak RSS come from ``os.wait4``. Cases (the default model
 * threads: the warm 5 s case with ``--threads 1`` and ``--threads 2``, alone and beside a
   CPU-bound process (a busy loop), and with the automatic choice beside it.
 
-Each timed case is the median of ``--repeats`` runs (default 3; the stream, batch and thread cases
-run ``--repeats-long`` times, default 1). The load average is recorded before and after every case.
+Each timed case is the median of ``--repeats`` runs (default 3; the stream and batch cases run
+``--repeats-long`` times, default 1, the thread cases ``--repeats-threads``, default 2). The load average is recorded before and after every case.
 Real speech (LibriSpeech from ../shared) is concatenated into the 5 s / 60 s clips.
 
     python benchmarks/animate.py --json benchmarks/results/animate.json
@@ -222,9 +222,9 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
                     name = f"threads_{threads}{'_busy' if busy else ''}"
                     if busy:
                         with Busy():
-                            row = repeat(name, [cmd], env, work, n_long, audio_s=5.0)
+                            row = repeat(name, [cmd], env, work, args.repeats_threads, audio_s=5.0)
                     else:
-                        row = repeat(name, [cmd], env, work, n_long, audio_s=5.0)
+                        row = repeat(name, [cmd], env, work, args.repeats_threads, audio_s=5.0)
                     row["busy"] = busy
                     rows.append(row)
     finally:
@@ -338,7 +338,8 @@ def main() -> int:
     ap.add_argument("--markdown", type=Path, default=None, help="print the README table of this JSON and exit")
     ap.add_argument("--update-readme", action="store_true", help="with --markdown: replace the README's table")
     ap.add_argument("--repeats", type=int, default=3, help="runs per case (median; default 3)")
-    ap.add_argument("--repeats-long", type=int, default=1, help="runs of the batch, stream and thread cases")
+    ap.add_argument("--repeats-long", type=int, default=1, help="runs of the batch and stream cases (default 1)")
+    ap.add_argument("--repeats-threads", type=int, default=2, help="runs of each thread case (default 2)")
     ap.add_argument("--only", default=None, help=f"comma-separated cases ({', '.join(LABELS)}; threads = all thread cases)")
     ap.add_argument("--stream-window", type=float, default=1.5, help="stream window in seconds (default 1.5)")
     ap.add_argument("--lookahead", type=float, default=0.5, help="stream look-ahead in seconds (default 0.5)")
