@@ -84,3 +84,45 @@ def test_gradients_flow_through_all_terms() -> None:
     total, _ = scantalk_loss(p, g, LossWeights(1.0, 1.0, 1.0), torch.tensor([2]))
     total.backward()
     assert p.grad is not None and torch.isfinite(p.grad).all() and p.grad.abs().sum() > 0
+
+
+def test_lip_gap_loss_sees_the_gap_and_its_spread() -> None:
+    from scantalk.train.losses import lip_gap_loss, split_lips
+
+    template = torch.zeros(4, 3)
+    template[:2, 1] = 0.005  # upper lip
+    template[2:, 1] = -0.005  # lower lip
+    upper, lower = split_lips(template, torch.arange(4))
+    assert upper.tolist() == [0, 1] and lower.tolist() == [2, 3]
+    T = 20
+    opening = 0.004 * torch.sin(torch.linspace(0, 6.28, T)).clamp(min=0)
+    target = template.expand(T, 4, 3).clone()
+    target[:, 2:, 1] -= opening[:, None]
+    still = template.expand(T, 4, 3).clone()
+    # a still mouth pays for the mean gap error AND for the missing spread
+    gaps_missing = float(((opening - 0) ** 2).mean() + opening.std() ** 2)
+    assert float(lip_gap_loss(still, target, upper, lower)) == pytest.approx(gaps_missing, rel=1e-5)
+    assert float(lip_gap_loss(target, target, upper, lower)) == pytest.approx(0.0, abs=1e-14)
+    # moving the whole face rigidly does not change the gap
+    assert float(lip_gap_loss(target + 0.01, target, upper, lower)) == pytest.approx(0.0, abs=1e-12)
+
+
+def test_stillness_loss_only_counts_vertices_the_ground_truth_keeps_still() -> None:
+    from scantalk.train.losses import stillness_loss
+
+    template = torch.zeros(3, 3)
+    target = template.expand(5, 3, 3).clone()
+    target[:, 0, 1] = 0.01  # vertex 0 moves in the ground truth
+    pred = target.clone()
+    pred[:, 0, 1] += 0.5  # error on the moving vertex: not a stillness error
+    assert float(stillness_loss(pred, target, template, 1e-4)) == 0.0
+    pred[:, 2, 0] = 0.003  # vertex 2 drifts although the truth keeps it still
+    assert float(stillness_loss(pred, target, template, 1e-4)) == pytest.approx(0.003**2 / 6, rel=1e-5)
+
+
+def test_new_terms_need_the_template() -> None:
+    p, g = _pair()
+    with pytest.raises(ConfigError, match="template"):
+        scantalk_loss(p, g, LossWeights(still=1.0), torch.tensor([0, 1]))
+    total, parts = scantalk_loss(p, g, LossWeights(lip_gap=1.0, still=1.0), torch.tensor([0, 1, 2, 3]), torch.zeros(7, 3) + g[0])
+    assert {"lip_gap", "still", "loss"} <= set(parts) and torch.isfinite(total)

@@ -745,11 +745,12 @@ class Trainer:
 
     def _loss(self, pred: torch.Tensor, target: torch.Tensor, sample: dict[str, Any]) -> tuple[torch.Tensor, dict[str, float]]:
         lip = None
-        if self.cfg.loss.lip > 0:
+        if self.cfg.loss.lip > 0 or self.cfg.loss.lip_gap > 0:
             lip_np, _ = self._masks_for(sample)
             lip = None if lip_np is None else torch.as_tensor(lip_np, dtype=torch.long, device=pred.device)
         T = min(pred.shape[0], target.shape[0])
-        return scantalk_loss(pred[:T], target[:T], self.cfg.loss, lip)
+        template = torch.as_tensor(sample["template"], device=pred.device)
+        return scantalk_loss(pred[:T], target[:T], self.cfg.loss, lip, template)
 
     def _loader(self, split: SplitData, order: Sequence[int], epoch: int) -> torch.utils.data.DataLoader:
         nw = self.cfg.data.num_workers

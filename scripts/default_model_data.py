@@ -1,0 +1,160 @@
+"""Training data of the default model: decimated training faces with augmented speech.
+
+``build_lowres(src, dst)`` reads a ``scantalk synth`` dataset and writes a generic dataset whose
+TRAINING split holds, for every training sequence, ``copies`` versions on decimated copies of its
+face (1.5-2.5k vertices; the ground truth is transferred exactly through the barycentric
+correspondence of :func:`scantalk.data.synthetic.transfer.decimate`) with augmented audio (gain,
+noise, 8 kHz band-limit, reverberation, chosen per copy), and whose VALIDATION split is a subset
+of the source's validation sequences at FULL resolution, unaugmented (model selection sees the
+resolution the model is used at). The test splits are not copied: the reproduction script scores
+them on the source dataset.
+
+The decoder's cost is linear in the vertex count, so a step on a 2k-vertex face costs about
+2.5x less than on FLAME's 5k; DiffusionNet is discretisation-agnostic, which is what lets a
+model trained on coarse faces run on fine ones.
+"""
+
+from __future__ import annotations
+
+import json
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+from scantalk.atomic import atomic_save_npy, atomic_write_text
+from scantalk.data.synthetic.transfer import decimate
+from scantalk.geometry.io import read_mesh, write_mesh
+from scantalk.geometry.mesh import Mesh
+
+TARGET_VERTICES = (1500, 2500)
+SAMPLE_RATE = 16000
+
+
+def decimate_to(mesh: Mesh, target: int = 2000, seed: int = 0, jitter: float = 0.3):
+    """Decimate ``mesh`` to about ``target`` vertices (cell size by bisection); (mesh, correspondence)."""
+    if mesh.num_vertices <= TARGET_VERTICES[1]:
+        return decimate(mesh, cell=0.003, jitter=jitter, seed=seed)
+    lo, hi = 0.002, 0.015
+    best = None
+    for _ in range(8):
+        cell = 0.5 * (lo + hi)
+        d, c = decimate(mesh, cell=cell, jitter=jitter, seed=seed)
+        if best is None or abs(d.num_vertices - target) < abs(best[0].num_vertices - target):
+            best = (d, c)
+        if TARGET_VERTICES[0] <= d.num_vertices <= TARGET_VERTICES[1] and abs(d.num_vertices - target) < 250:
+            break
+        if d.num_vertices > target:
+            lo = cell
+        else:
+            hi = cell
+    return best
+
+
+def augment_audio(audio: np.ndarray, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """A randomly degraded copy of a 16 kHz waveform, and what was done (JSON)."""
+    import soxr
+
+    a = audio.astype(np.float64)
+    info: dict = {}
+    if rng.random() < 0.35:  # telephone band: down to 8 kHz and back
+        a = soxr.resample(soxr.resample(a, SAMPLE_RATE, 8000), 8000, SAMPLE_RATE)[: len(audio)]
+        a = np.pad(a, (0, len(audio) - len(a)))
+        info["band_limit_hz"] = 4000
+    if rng.random() < 0.35:  # a small room: exponentially decaying noise impulse response
+        rt60 = float(rng.uniform(0.15, 0.5))
+        n = int(rt60 * SAMPLE_RATE)
+        ir = rng.standard_normal(n) * np.exp(-6.9 * np.arange(n) / n)
+        ir[0] = 1.0
+        ir /= np.sqrt((ir**2).sum())
+        a = np.convolve(a, ir)[: len(audio)]
+        info["reverb_rt60_s"] = rt60
+    if rng.random() < 0.6:
+        snr = float(rng.uniform(15, 40))
+        p = float(np.mean(a**2)) + 1e-12
+        a = a + rng.standard_normal(len(a)) * np.sqrt(p / 10 ** (snr / 10))
+        info["noise_snr_db"] = snr
+    gain = float(10 ** (rng.uniform(-12, 6) / 20))
+    a = a * gain
+    info["gain"] = gain
+    peak = float(np.abs(a).max())
+    if peak > 0.99:
+        a *= 0.99 / peak
+    return a.astype(np.float32), info
+
+
+def _write_wav(path: Path, audio: np.ndarray) -> None:
+    import soundfile
+
+    soundfile.write(str(path), audio, SAMPLE_RATE, subtype="PCM_16", format="WAV")
+
+
+def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 16, seed: int = 0,
+                 per_epoch: int = 1) -> dict:
+    """Write the decimated, augmented training dataset (see the module docstring); returns its summary.
+
+    ``copies`` versions of each training sequence are written (copy 0 keeps the clean audio when
+    ``copies > 1``); the training split lists ``per_epoch`` of them per source sequence, taken in
+    turn (sequence i gets copies i, i+1, ... mod ``copies``), so that an epoch sees every sentence
+    once at the same cost while half the sentences come with degraded audio."""
+    import soundfile
+
+    desc = json.loads((src / "dataset.json").read_text())
+    (dst / "meshes").mkdir(parents=True, exist_ok=True)
+    (dst / "sequences").mkdir(parents=True, exist_ok=True)
+    decimated: dict[tuple[str, int], tuple[str, object]] = {}
+    train_names: list[str] = []
+    for index, name in enumerate(desc["splits"]["train"]):
+        meta = json.loads((src / "sequences" / name / "meta.json").read_text())
+        key = Path(meta["neutral"]).stem
+        verts = None
+        audio = None
+        for c in range(copies):
+            out_name = f"{name}-d{c}"
+            out = dst / "sequences" / out_name
+            if (c - index) % copies < per_epoch:
+                train_names.append(out_name)
+            if (out / "meta.json").exists():
+                continue
+            if (key, c) not in decimated:
+                mesh = read_mesh(src / meta["neutral"])
+                d, corr = decimate_to(mesh, seed=zlib.crc32(f"{key}/{c}".encode()) ^ seed)
+                dkey = f"{key}-d{c}"
+                write_mesh(dst / "meshes" / f"{dkey}.ply", d)
+                # the template as the dataset reader will see it (the file's precision)
+                decimated[(key, c)] = (dkey, (mesh, corr, read_mesh(dst / "meshes" / f"{dkey}.ply").vertices))
+            dkey, (mesh, corr, dtemplate) = decimated[(key, c)]
+            if verts is None:
+                verts = np.load(src / "sequences" / name / "vertices.npy")
+                audio, sr = soundfile.read(str(src / "sequences" / name / "audio.wav"), dtype="float32")
+                assert sr == SAMPLE_RATE
+            disp = verts.astype(np.float64) - mesh.vertices[None]
+            dverts = dtemplate[None] + corr.transfer(disp)
+            rng = np.random.default_rng([seed, zlib.crc32(out_name.encode())])
+            a, aug = (audio, {}) if c == 0 and copies > 1 else augment_audio(audio, rng)
+            out.mkdir(parents=True, exist_ok=True)
+            _write_wav(out / "audio.wav", a)
+            atomic_save_npy(out / "vertices.npy", dverts.astype(np.float32))
+            m = {k: v for k, v in meta.items() if k not in ("articulation",)}
+            m.update({"neutral": f"meshes/{dkey}.ply", "topology": dkey, "audio": "audio.wav",
+                      "vertices": "vertices.npy", "augmentation": aug, "decimated_from": meta["neutral"]})
+            atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
+    val_all = list(desc["splits"].get("val", []))
+    step = max(1, len(val_all) // max(val_sequences, 1))
+    val_names = []
+    for name in val_all[::step][:val_sequences]:
+        meta = json.loads((src / "sequences" / name / "meta.json").read_text())
+        out = dst / "sequences" / name
+        out.mkdir(parents=True, exist_ok=True)
+        m = {k: v for k, v in meta.items() if k not in ("articulation",)}
+        m.update({"neutral": str((src / meta["neutral"]).resolve()),
+                  "audio": str((src / "sequences" / name / "audio.wav").resolve()),
+                  "vertices": str((src / "sequences" / name / "vertices.npy").resolve())})
+        atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
+        val_names.append(name)
+    summary = {"format": "scantalk-generic", "version": 1, "name": "scantalk-synth-lowres",
+               "splits": {"train": train_names, "val": val_names, "test": []},
+               "source": str(src), "copies": copies,
+               "vertices": {dk: int(len(t[2])) for dk, t in decimated.values()}}
+    atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
+    return summary
