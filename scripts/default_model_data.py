@@ -90,13 +90,15 @@ def _write_wav(path: Path, audio: np.ndarray) -> None:
 
 
 def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 16, seed: int = 0,
-                 per_epoch: int = 1) -> dict:
+                 per_epoch: int = 1, max_train: int = 0) -> dict:
     """Write the decimated, augmented training dataset (see the module docstring); returns its summary.
 
     ``copies`` versions of each training sequence are written (copy 0 keeps the clean audio when
     ``copies > 1``); the training split lists ``per_epoch`` of them per source sequence, taken in
     turn (sequence i gets copies i, i+1, ... mod ``copies``), so that an epoch sees every sentence
-    once at the same cost while half the sentences come with degraded audio."""
+    once at the same cost while half the sentences come with degraded audio. ``max_train > 0`` keeps
+    that many source sequences, evenly spaced (the frozen Whisper features of a new sequence cost a
+    full 30 s encoder pass, several seconds on a busy CPU: fewer sentences, more epochs)."""
     import soundfile
 
     desc = json.loads((src / "dataset.json").read_text())
@@ -104,7 +106,10 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
     (dst / "sequences").mkdir(parents=True, exist_ok=True)
     decimated: dict[tuple[str, int], tuple[str, object]] = {}
     train_names: list[str] = []
-    for index, name in enumerate(desc["splits"]["train"]):
+    sources = list(desc["splits"]["train"])
+    if max_train and len(sources) > max_train:
+        sources = [sources[i] for i in np.round(np.linspace(0, len(sources) - 1, max_train)).astype(int)]
+    for index, name in enumerate(sources):
         meta = json.loads((src / "sequences" / name / "meta.json").read_text())
         key = Path(meta["neutral"]).stem
         verts = None

@@ -30,6 +30,7 @@ import numpy as np
 
 from scantalk.data.alignments import PhoneInterval
 from scantalk.data.synthetic.rig import locate_mouth
+from scantalk.errors import MeshError
 from scantalk.geometry.mesh import Mesh
 
 #: Opening implied by each ARPAbet phone, 0 (closed) .. 1 (wide open).
@@ -124,8 +125,11 @@ class LipVertices:
     kind: str
 
 
-def lip_vertices(vertices: np.ndarray, faces: np.ndarray) -> LipVertices:
+def lip_vertices(vertices: np.ndarray, faces: np.ndarray, kind: str = "auto") -> LipVertices:
     """The lip vertex sets of a neutral face in the model frame (metres, y up, +z front).
+
+    ``kind``: ``inner``/``outer`` as in :class:`LipVertices`, or ``auto`` (inner when the mesh has a
+    mouth opening, else outer).
 
     Raises:
         MeshError: no mouth can be located.
@@ -139,7 +143,10 @@ def lip_vertices(vertices: np.ndarray, faces: np.ndarray) -> LipVertices:
         return ids[keep] if keep.any() else ids
 
     upper, lower = central(np.asarray(mouth.upper)), central(np.asarray(mouth.lower))
-    if mouth.has_opening and upper.size and lower.size and not np.intersect1d(upper, lower).size:
+    inner_ok = mouth.has_opening and upper.size and lower.size and not np.intersect1d(upper, lower).size
+    if kind == "inner" and not inner_ok:
+        raise MeshError("lip_vertices: no mouth opening to measure the inner lips on")
+    if kind != "outer" and inner_ok:
         return LipVertices(upper, lower, 2.0 * hw, "inner")
     near = (np.abs(v[:, 0] - c[0]) <= 0.5 * hw) & (v[:, 2] > c[2] - 0.01)
     dy = v[:, 1] - c[1]
