@@ -25,6 +25,8 @@ COMMANDS: dict[str, str] = {
     "import-checkpoint": "scantalk.cli.import_checkpoint",
     "synth": "scantalk.cli.synth",
     "head": "scantalk.cli.head",
+    "serve": "scantalk.cli.serve",
+    "view": "scantalk.cli.view",
 }
 
 
