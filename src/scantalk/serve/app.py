@@ -255,7 +255,7 @@ def create_app(settings: ServeSettings) -> FastAPI:
         finally:
             shutil.rmtree(folder, ignore_errors=True)
         out = json.loads(relabel(json.dumps(info, default=str), {str(path): label}))
-        return {"report": out, "alignment": alignment, "text": relabel(text, labels)}
+        return {"report": out, "alignment": alignment, "text": relabel(text, labels, one_line=False)}
 
     # ---------------------------------------------------------------- jobs
     @app.post("/api/jobs", status_code=202, summary="Submit a mesh and speech (audio file or text)")

@@ -48,11 +48,11 @@ def audio_extension(filename: str | None, label: str) -> str:
     return upload_extension(filename, AUDIO_EXTENSIONS, "audio", label)
 
 
-def relabel(message: str, labels: dict[str, str]) -> str:
-    """``message`` with each server path replaced by the client's label, on one line."""
+def relabel(message: str, labels: dict[str, str], *, one_line: bool = True) -> str:
+    """``message`` with each server path replaced by the client's label (on one line by default)."""
     for path, label in sorted(labels.items(), key=lambda kv: -len(kv[0])):
         message = message.replace(path, label)
-    return " ".join(message.split())
+    return " ".join(message.split()) if one_line else message
 
 
 def read_input_mesh(path: Path) -> Mesh:
