@@ -10,7 +10,7 @@ chunked body without a length, and random bad requests (every answer a 4xx, no 5
 trace). The tests in tests/serve use the same drivers.
 
     python benchmarks/serve_load.py [--clients 20] [--workers 2] [--queue 16] [--bad 1000]
-        [--model DIR] [--json benchmarks/results/serve_load.json] [--update-readme]
+        [--model DIR] [--json benchmarks/serve_load.json] [--update-readme]
 """
 
 from __future__ import annotations
@@ -361,19 +361,18 @@ def chunked_oversize(server: Server, limit_bytes: int) -> dict[str, Any]:
         auth = "".join(f"{k}: {v}\r\n" for k, v in server.headers.items())
         s.sendall((f"POST /api/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Content-Type: multipart/form-data; "
                    "boundary=x\r\nTransfer-Encoding: chunked\r\n\r\n").encode())
-        s.sendall(b"--x\r\nContent-Disposition: form-data; name=\"mesh\"; filename=\"big.ply\"\r\n\r\n")
-        s.settimeout(0.0)
+        part = b"--x\r\nContent-Disposition: form-data; name=\"mesh\"; filename=\"big.ply\"\r\n\r\n"
+        s.sendall(f"{len(part):x}\r\n".encode() + part + b"\r\n")
+        s.settimeout(0.05)
         try:
             while sent < 4 * limit_bytes:
                 try:
                     reply += s.recv(65536)
                     if reply:
                         break
-                except BlockingIOError:
+                except TimeoutError:
                     pass
-                s.settimeout(5.0)
                 s.sendall(f"{len(chunk):x}\r\n".encode() + chunk + b"\r\n")
-                s.settimeout(0.0)
                 sent += len(chunk)
         except (BrokenPipeError, ConnectionResetError):
             pass
@@ -409,10 +408,10 @@ def random_bad_requests(server: Server, mesh: Path, count: int, seed: int = 0) -
         kind = rng.randrange(10)
         if kind == 0:
             return session.post(u + "/api/jobs", files={"mesh": ("m.ply", good)},
-                                data={"text": "hi", "fps": rng.choice(["abc", "-1", "0", "nan", "inf", "1e9", ""])})
+                                data={"text": "hi", "fps": rng.choice(["abc", "-1", "0", "nan", "inf", "1e9", "3,0"])})
         if kind == 1:
             return session.post(u + "/api/jobs", files={"mesh": ("m.ply", good)},
-                                data={"text": "hi", rng.choice(["up", "forward"]): junk(rng.randrange(1, 12))})
+                                data={"text": "hi", rng.choice(["up", "forward"]): "?" + junk(rng.randrange(0, 12))})
         if kind == 2:
             return session.post(u + "/api/jobs", files={"mesh": ("m.ply", good)},
                                 data={"text": "hi", "units": junk(3), "formats": junk(5)})
@@ -436,9 +435,12 @@ def random_bad_requests(server: Server, mesh: Path, count: int, seed: int = 0) -
         return session.post(u + "/api/jobs", files={"mesh": ("m.ply", good)},
                             data={"text": "hi", "voice": junk(30)})
 
+    accepted = []
     for _ in range(count):
         r = case()
         statuses[str(r.status_code)] = statuses.get(str(r.status_code), 0) + 1
+        if r.status_code < 400:
+            accepted.append(r.request.body[:300] if isinstance(r.request.body, bytes) else str(r.request.url))
         body = r.text
         traces += ("Traceback" in body) or ('File "' in body)
         try:
@@ -448,7 +450,8 @@ def random_bad_requests(server: Server, mesh: Path, count: int, seed: int = 0) -
             non_json += 1
     return {"requests": count, "statuses": statuses,
             "all_4xx": all(400 <= int(k) < 500 for k in statuses), "tracebacks": traces,
-            "without_json_error": non_json, "healthy_after": bool(server.health()["ok"])}
+            "without_json_error": non_json, "healthy_after": bool(server.health()["ok"]),
+            "accepted_examples": [repr(a) for a in accepted[:3]]}
 
 
 # ----------------------------------------------------------------------------- report
@@ -500,7 +503,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--queue", type=int, default=16)
     p.add_argument("--bad", type=int, default=1000)
     p.add_argument("--model", default=None, help="checkpoint for the load run (default: the embedded model)")
-    p.add_argument("--json", type=Path, default=REPO / "benchmarks" / "results" / "serve_load.json")
+    p.add_argument("--json", type=Path, default=REPO / "benchmarks" / "serve_load.json")
     p.add_argument("--update-readme", action="store_true")
     p.add_argument("--from-json", action="store_true", help="only print / write the table from --json")
     args = p.parse_args(argv)

@@ -40,3 +40,24 @@ def tiny_server(bench, inputs, tmp_path_factory):
                       "--max-upload-mb", str(UPLOAD_LIMIT_MB),
                       data_dir=tmp_path_factory.mktemp("tiny-server")) as srv:
         yield srv
+
+
+@pytest.fixture(scope="session")
+def speech_wav(inputs) -> Path:
+    """About 2 s of espeak-ng speech as a WAV file."""
+    import soundfile as sf
+
+    from scantalk.data.synthetic.speech import synthesize
+
+    utt = synthesize("Put the big map back on the table.")
+    path = inputs["dir"] / "speech.wav"
+    sf.write(str(path), utt.audio, 16_000, subtype="PCM_16")
+    return path
+
+
+@pytest.fixture(scope="session")
+def real_server(bench, tmp_path_factory):
+    """`scantalk serve` with the embedded default model (one worker), shared by the slow tests."""
+    with bench.Server("--workers", "1", "--token", "t0ken",
+                      data_dir=tmp_path_factory.mktemp("real-server")) as srv:
+        yield srv

@@ -49,7 +49,7 @@ def test_chunked_oversize_body_is_cut_at_the_limit(tiny_server, bench):
 
 def test_1000_random_bad_requests_are_all_4xx(tiny_server, bench, inputs):
     out = bench.random_bad_requests(tiny_server, inputs["small"], 1000)
-    assert out["all_4xx"], out["statuses"]
+    assert out["all_4xx"], out
     assert out["tracebacks"] == 0 and out["without_json_error"] == 0
     assert out["healthy_after"]
     assert tiny_server.job_folders() == 0 or tiny_server.health()["jobs"]["queued"] == 0

@@ -142,6 +142,17 @@ class Viewer {
 const viewer = new Viewer($("viewer"));
 window.studio.viewer = viewer;
 window.studio.mouthBox = () => viewer.mouthBox();
+// RGBA pixels of the rendered canvas inside a box [x0, y0, x1, y1] (CSS pixels), for checks.
+window.studio.pixels = (box) => {
+  viewer.render();
+  const c = document.createElement("canvas");
+  const [x0, y0, x1, y1] = box.map(Math.round);
+  c.width = x1 - x0; c.height = y1 - y0;
+  const ctx = c.getContext("2d");
+  const sx = viewer.canvas.width / viewer.canvas.clientWidth;
+  ctx.drawImage(viewer.canvas, x0 * sx, y0 * sx, (x1 - x0) * sx, (y1 - y0) * sx, 0, 0, c.width, c.height);
+  return Array.from(ctx.getImageData(0, 0, c.width, c.height).data);
+};
 const audioEl = $("audio");
 let clockStart = null;
 
