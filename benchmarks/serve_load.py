@@ -217,6 +217,7 @@ def run_load(server: Server, mesh: Path, clients: int, text: str = SENTENCE) -> 
                 job = wait_job(server, r.json()["id"])
                 rec["state"] = job["state"]
                 rec["error"] = job["error"]
+                rec["run_s"] = (job.get("report") or {}).get("timings", {}).get("total_s")
             else:
                 rec["error"] = r.json().get("error")
         except Exception as exc:  # noqa: BLE001 - recorded as lost
@@ -252,6 +253,7 @@ def run_load(server: Server, mesh: Path, clients: int, text: str = SENTENCE) -> 
                 - sum(r.get("state") == "failed" for r in accepted) + (clients - len(results)),
         "p50_latency_s": round(float(np.percentile(lat, 50)), 2),
         "p95_latency_s": round(float(np.percentile(lat, 95)), 2),
+        "median_run_s": round(float(np.median([r["run_s"] for r in done if r.get("run_s")] or [0.0])), 2),
         "wall_s": round(wall, 2),
         "throughput_jobs_per_min": round(60.0 * len(done) / wall, 2),
         "memory_mb_before": mem_before,
@@ -464,7 +466,9 @@ def table(result: dict[str, Any]) -> str:
         f"| accepted (202) / refused (429) / other | {load['accepted']} / {load['refused_429']} / "
         f"{len(load['other_status'])} |",
         f"| completed / failed / lost | {load['completed']} / {load['failed']} / {load['lost']} |",
-        f"| latency submit -> done p50 / p95 | {load['p50_latency_s']} s / {load['p95_latency_s']} s |",
+        f"| latency submit -> done p50 / p95 (mostly waiting in the queue) | {load['p50_latency_s']} s / "
+        f"{load['p95_latency_s']} s |",
+        f"| pipeline time per job in a worker (median) | {load.get('median_run_s', 'n/a')} s |",
         f"| throughput | {load['throughput_jobs_per_min']} jobs/min ({load['wall_s']} s wall) |",
         f"| memory (server + workers) before / peak / after | {load['memory_mb_before']['total']} / "
         f"{load['memory_mb_peak_total']} / {load['memory_mb_after']['total']} MiB |",

@@ -173,3 +173,17 @@ def test_view_serves_a_saved_animation(tmp_path, inputs):
         assert c.get(job["results"]["glb"]).content[:4] == b"glTF"
         r = c.get(f"/api/jobs/{job_id}/result.mp4")  # no workers in view mode: a clear refusal
         assert r.status_code == 503 and "no workers" in r.json()["error"]
+
+
+def test_serve_cli_warns_when_not_on_loopback(monkeypatch, capsys, tmp_path):
+    import uvicorn
+
+    seen = {}
+    monkeypatch.setattr(uvicorn, "run", lambda app, host, port, **kw: seen.update(host=host, port=port))
+    assert cli_main(["serve", "--host", "0.0.0.0", "--port", "8123", "--data-dir", str(tmp_path)]) == 0
+    err = capsys.readouterr().err
+    assert "warning: binding 0.0.0.0" in err and "no token" in err
+    assert seen == {"host": "0.0.0.0", "port": 8123}
+    assert cli_main(["serve", "--data-dir", str(tmp_path)]) == 0
+    assert "warning" not in capsys.readouterr().err and seen["host"] == "127.0.0.1"
+    assert cli_main(["serve", "--workers", "0", "--data-dir", str(tmp_path)]) == 1
