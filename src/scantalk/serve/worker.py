@@ -73,7 +73,7 @@ def run_animate(task: dict[str, Any], model: Any, progress: Any) -> dict[str, An
     """Animate the job's mesh from its audio or text and write the requested formats."""
     import soundfile as sf
 
-    from scantalk.animate import animate
+    from scantalk.pipeline import animate
 
     folder = Path(task["folder"])
     opts = task["options"]
@@ -119,7 +119,7 @@ def _save(anim: Any, folder: Path, fmt: str) -> Path:
 
 def run_export(task: dict[str, Any]) -> dict[str, Any]:
     """Export a finished job's ``result.npz`` to one more format (on first download)."""
-    from scantalk.animate import Animation
+    from scantalk.animation import Animation
     from scantalk.data.audio import load_audio
     from scantalk.export import read_npz
 
