@@ -472,12 +472,13 @@ def table(result: dict[str, Any]) -> str:
         f"| throughput | {load['throughput_jobs_per_min']} jobs/min ({load['wall_s']} s wall) |",
         f"| memory (server + workers) before / peak / after | {load['memory_mb_before']['total']} / "
         f"{load['memory_mb_peak_total']} / {load['memory_mb_after']['total']} MiB |",
-        f"| load average at start | {result['loadavg'][0]:.2f} (2 shared cores) |",
+        f"| load average (1 min) at start / end | {result['loadavg'][0]:.2f} / "
+        f"{result.get('loadavg_end', [float('nan')])[0]:.2f} ({result['cpus']} shared cores) |",
         "", "| fault | outcome |", "|---|---|",
         f"| kill -9 a worker mid-job | job {f['kill']['job_state']} (\"{f['kill']['job_error']}\"); next job "
         f"{f['kill']['next_job_state']}; workers replaced: {f['kill']['replaced']} |",
-        f"| client disconnects mid-upload | server healthy: {f['disconnect']['healthy']}; job folders "
-        f"{f['disconnect']['job_folders_before']} -> {f['disconnect']['job_folders_after']} |",
+        f"| client disconnects mid-upload | server healthy: {f['disconnect']['healthy']}; job folders on disk "
+        f"before / after: {f['disconnect']['job_folders_before']} / {f['disconnect']['job_folders_after']} |",
         f"| truncated / corrupt upload (OBJ, PLY, OFF, STL, GLB, empty) | "
         f"{sum(1 for a in f['corrupt'].values() if a['status'] == 422)} / {len(f['corrupt'])} answered 422 "
         "with a one-line message |",

@@ -19,7 +19,8 @@ CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 DRIVER = shutil.which("chromedriver") or "/usr/bin/chromedriver"
 FLAGS = ("--headless --no-sandbox --disable-gpu --disable-quic --no-first-run --disable-background-networking "
          "--disable-component-update --disable-sync --enable-unsafe-swiftshader "
-         "--autoplay-policy=no-user-gesture-required --window-size=1200,860").split()
+         "--autoplay-policy=no-user-gesture-required --use-fake-ui-for-media-stream "
+         "--use-fake-device-for-media-stream --window-size=1200,860").split()
 
 
 @pytest.fixture(scope="module")
@@ -114,6 +115,15 @@ def test_studio_upload_run_play_and_errors(browser, real_server, inputs, speech_
     links = {a.get_attribute("data-format"): a.get_attribute("href")
              for a in browser.find_elements(By.CSS_SELECTOR, "#downloads a")}
     assert set(links) == {"npz", "glb", "usd", "pc2", "mp4"} and all(job["id"] in h for h in links.values())
+
+    # The microphone (Chromium's fake device): MediaRecorder -> WAV encoded in the page -> the upload.
+    browser.find_element(By.ID, "record").click()
+    _until(lambda: "recording" in browser.find_element(By.ID, "record-state").text, 10, "recording")
+    time.sleep(1.5)
+    browser.find_element(By.ID, "record").click()
+    _until(lambda: browser.find_element(By.ID, "audio-name").text == "recording.wav", 15, "the recording")
+    size = browser.execute_script("return window.studio.state.audio.size")
+    assert size > 44 + 16000, size  # a WAV header and more than 0.5 s of 16-bit samples
 
     bad = tmp_path / "broken.obj"
     bad.write_text("v 0 0 0\nv 1 0 0\nf 1 2 7\n")

@@ -26,7 +26,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from scantalk import __version__
-from scantalk.errors import ScanTalkError
+from scantalk.errors import ConfigError, MeshError, ScanTalkError
 from scantalk.serve.jobs import FINAL_STATES, Job, JobStore, is_job_id
 from scantalk.serve.limits import BodyLimitMiddleware, TokenMiddleware
 from scantalk.serve.pool import QueueFull, WorkerPool
@@ -279,12 +279,8 @@ def create_app(settings: ServeSettings) -> FastAPI:
         labels = {str(folder): job_id}
         try:
             if audio is None and text is None:
-                from scantalk.errors import ConfigError
-
                 raise ConfigError("give an audio file or text to synthesise")
             if audio is not None and text is not None:
-                from scantalk.errors import ConfigError
-
                 raise ConfigError("give either an audio file or text, not both")
             options = parse_options(fps, units, up, forward, formats, text, settings.max_text_chars)
             mesh_name = f"mesh{mesh_extension(mesh.filename, mesh_label)}"
@@ -297,8 +293,6 @@ def create_app(settings: ServeSettings) -> FastAPI:
             m = read_input_mesh(folder / mesh_name)
             check_mesh_size(m, mesh_label, settings.max_vertices)
             if m.is_point_cloud:
-                from scantalk.errors import MeshError
-
                 raise MeshError(f"{mesh_label}: is a point cloud (no faces); scantalk animates surfaces")
             seconds = None
             if audio is not None and audio_name is not None:
