@@ -348,7 +348,16 @@ def huge_upload(server: Server) -> dict[str, Any]:
         auth = "".join(f"{k}: {v}\r\n" for k, v in server.headers.items())
         s.sendall((f"POST /api/jobs HTTP/1.1\r\nHost: 127.0.0.1\r\n{auth}Content-Type: multipart/form-data; "
                    f"boundary=x\r\nContent-Length: {2 * 1024 ** 3}\r\n\r\n").encode())
-        reply = s.recv(65536).decode("latin-1")
+        data = b""
+        try:
+            while True:  # the answer comes with "Connection: close": read to the end
+                part = s.recv(65536)
+                if not part:
+                    break
+                data += part
+        except OSError:
+            pass
+        reply = data.decode("latin-1")
     status = int(reply.split()[1])
     return {"status": status, "seconds": round(time.perf_counter() - t0, 3),
             "body": reply.split("\r\n\r\n", 1)[-1][:200]}

@@ -95,7 +95,7 @@ def test_studio_upload_run_play_and_errors(browser, real_server, inputs, speech_
         time.sleep(0.5)
         shots[name] = np.array(browser.execute_script("return window.studio.pixels(arguments[0])", box),
                                dtype=np.float64)
-        browser.save_screenshot(str(ARTIFACTS / f"studio_t{t:.2f}s_{name}.png"))
+        browser.save_screenshot(str(ARTIFACTS / f"studio_mouth_{name}.png"))
     diff = np.abs(shots["open"] - shots["closed"]).reshape(-1, 4)[:, :3]
     changed = float((diff.max(axis=1) > 8).mean())
     assert changed > 0.02, f"mouth region pixels barely change between {t_closed:.2f} s and {t_open:.2f} s"
