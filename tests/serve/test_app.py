@@ -187,3 +187,53 @@ def test_serve_cli_warns_when_not_on_loopback(monkeypatch, capsys, tmp_path):
     assert cli_main(["serve", "--data-dir", str(tmp_path)]) == 0
     assert "warning" not in capsys.readouterr().err and seen["host"] == "127.0.0.1"
     assert cli_main(["serve", "--workers", "0", "--data-dir", str(tmp_path)]) == 1
+
+
+def test_view_command_serves_a_glb_with_its_audio(tmp_path, inputs, bench):
+    import json
+    import subprocess
+    import sys
+
+    import requests
+
+    from scantalk.export import write_animation
+    from scantalk.geometry.io import read_mesh
+
+    mesh = read_mesh(inputs["small"])
+    verts = np.repeat(mesh.vertices[None].astype(np.float32), 12, axis=0)
+    verts[6:, :, 1] += 0.002
+    write_animation(tmp_path / "anim.glb", verts, mesh.faces, 30.0, audio_path=inputs["tone"])
+    port = bench.free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "scantalk", "view", str(tmp_path / "anim.glb"), "--no-browser",
+                             "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        url = json.loads(proc.stdout.readline())["url"]
+        assert url.startswith(f"http://localhost:{port}/?job=")
+        job_id = url.rsplit("=", 1)[1]
+        base = f"http://127.0.0.1:{port}"
+        for _ in range(100):
+            try:
+                job = requests.get(f"{base}/api/jobs/{job_id}", timeout=2).json()
+                break
+            except requests.ConnectionError:
+                time.sleep(0.1)
+        assert job["state"] == "done" and job["audio"]
+        assert requests.get(base + job["audio"], timeout=5).content[:4] == b"RIFF"
+        assert requests.get(base + job["results"]["glb"], timeout=5).content[:4] == b"glTF"
+        assert "studio.js" in requests.get(base + "/", timeout=5).text
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
+
+
+def test_audio_length_limit(tmp_path, inputs):
+    with TestClient(create_app(ServeSettings(workers=0, max_audio_s=0.5, data_dir=tmp_path))) as c:
+        r = c.post("/api/jobs", files={"mesh": ("face.ply", inputs["small"].read_bytes()),
+                                       "audio": ("tone.wav", inputs["tone"].read_bytes())})
+        assert r.status_code == 422
+        assert r.json()["error"] == ("tone.wav: 1.0 s of speech is above the server's limit of 0.5 s "
+                                     "(--max-audio-seconds)")
+        r = c.post("/api/jobs", files={"mesh": ("face.ply", inputs["small"].read_bytes())},
+                   data={"text": "x" * 5000})
+        assert r.status_code == 422 and "above the server's limit of 2000" in r.json()["error"]
+        assert not any((tmp_path / "jobs").iterdir())  # refused jobs leave no folder

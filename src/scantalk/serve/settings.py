@@ -39,7 +39,6 @@ class ServeSettings:
         data_dir: the parent of the per-job folders.
         model: checkpoint directory or ``.pth.tar`` for the workers (None: the embedded model).
         threads_per_worker: torch threads in each worker.
-        allow_cors: unused by default; the studio is served from the same origin.
     """
 
     host: str = "127.0.0.1"
