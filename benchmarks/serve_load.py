@@ -309,6 +309,7 @@ def disconnect_mid_upload(server: Server, mesh: Path) -> dict[str, Any]:
 def corrupt_variants(folder: Path, mesh_ply: Path) -> dict[str, bytes]:
     """Truncated and garbage versions of a valid mesh in each accepted format."""
     from scantalk.data.synthetic.head import procedural_head
+    from scantalk.animation import Animation
     from scantalk.export import write_animation
     from scantalk.geometry.io import read_mesh, write_mesh
 
@@ -322,7 +323,7 @@ def corrupt_variants(folder: Path, mesh_ply: Path) -> dict[str, bytes]:
         out[f"truncated{ext}"] = data[: len(data) // 2]
         out[f"garbage{ext}"] = bytes(random.Random(ext).getrandbits(8) for _ in range(2000))
     glb = folder / "valid.glb"
-    write_animation(glb, small.vertices[None].astype(np.float32), small.faces, 30.0, overwrite=True)
+    write_animation(glb, Animation(small.vertices[None].astype(np.float32), small.faces, 30.0), overwrite=True)
     data = glb.read_bytes()
     out["truncated.glb"] = data[: len(data) // 2]
     out["garbage.glb"] = b"glTF" + bytes(random.Random(7).getrandbits(8) for _ in range(2000))

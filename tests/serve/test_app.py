@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from scantalk.animation import Animation
 from scantalk.cli import main as cli_main
 from scantalk.serve import ServeSettings, create_app
 
@@ -160,7 +161,7 @@ def test_view_serves_a_saved_animation(tmp_path, inputs):
     mesh = read_mesh(inputs["small"])
     verts = np.repeat(mesh.vertices[None].astype(np.float32), 10, axis=0)
     verts[5:, :, 1] += 0.001
-    write_animation(tmp_path / "anim.npz", verts, mesh.faces, 30.0, audio_path=inputs["tone"])
+    write_animation(tmp_path / "anim.npz", Animation(verts, mesh.faces, 30.0, audio_path=str(inputs["tone"])))
     folder = tmp_path / "view"
     folder.mkdir()
     files = prepare_view(tmp_path / "anim.npz", None, folder)
@@ -202,7 +203,7 @@ def test_view_command_serves_a_glb_with_its_audio(tmp_path, inputs, bench):
     mesh = read_mesh(inputs["small"])
     verts = np.repeat(mesh.vertices[None].astype(np.float32), 12, axis=0)
     verts[6:, :, 1] += 0.002
-    write_animation(tmp_path / "anim.glb", verts, mesh.faces, 30.0, audio_path=inputs["tone"])
+    write_animation(tmp_path / "anim.glb", Animation(verts, mesh.faces, 30.0, audio_path=str(inputs["tone"])))
     port = bench.free_port()
     proc = subprocess.Popen([sys.executable, "-m", "scantalk", "view", str(tmp_path / "anim.glb"), "--no-browser",
                              "--port", str(port)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)

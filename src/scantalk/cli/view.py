@@ -54,6 +54,7 @@ def prepare_view(path: Path, audio: Path | None, folder: Path) -> dict[str, str]
     """Write ``result.glb`` (+ ``result.npz``) and ``audio.wav`` for the viewer into ``folder``."""
     import soundfile as sf
 
+    from scantalk.animation import Animation
     from scantalk.data.audio import load_audio
     from scantalk.export import read_gltf_animation, read_npz, write_animation
 
@@ -74,11 +75,10 @@ def prepare_view(path: Path, audio: Path | None, folder: Path) -> dict[str, str]
         if wave is None and saved.audio is not None:
             from scantalk.data.audio import load_audio_array
 
-            wave = load_audio_array(saved.audio, saved.audio_sample_rate)
+            wave = load_audio_array(saved.audio, saved.sample_rate)
             sf.write(str(folder / "audio.wav"), wave, 16_000, subtype="PCM_16")
             files["wav"] = "audio.wav"
-        faces = saved.faces if saved.faces.size else None
-        write_animation(folder / "result.glb", saved.vertices, faces, saved.fps)
+        write_animation(folder / "result.glb", Animation(saved.vertices, saved.faces, saved.fps))
         files["npz"] = "result.npz"
         (folder / "result.npz").write_bytes(path.read_bytes())
     else:

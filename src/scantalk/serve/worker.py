@@ -119,14 +119,13 @@ def _save(anim: Any, folder: Path, fmt: str) -> Path:
 
 def run_export(task: dict[str, Any]) -> dict[str, Any]:
     """Export a finished job's ``result.npz`` to one more format (on first download)."""
-    from scantalk.animation import Animation
     from scantalk.data.audio import load_audio
     from scantalk.export import read_npz
 
     folder = Path(task["folder"])
     saved = read_npz(folder / "result.npz")
     report = json.loads((folder / "report.json").read_text())
-    anim = Animation(vertices=saved.vertices, faces=saved.faces if saved.faces.size else None,
-                     fps=saved.fps, audio=load_audio(folder / "audio.wav"), report=report)
+    anim = dataclasses.replace(saved, audio=load_audio(folder / "audio.wav"), sample_rate=16_000,
+                               audio_path=None, report=report)
     fmt = task["format"]
     return {"files": {fmt: _save(anim, folder, fmt).name}}
