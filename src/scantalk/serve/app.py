@@ -27,6 +27,8 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from scantalk import __version__
 from scantalk.errors import ConfigError, MeshError, ScanTalkError
+from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.inspect import format_report, inspect_mesh
 from scantalk.serve.jobs import FINAL_STATES, Job, JobStore, is_job_id
 from scantalk.serve.limits import BodyLimitMiddleware, TokenMiddleware
 from scantalk.serve.pool import QueueFull, WorkerPool
@@ -229,9 +231,6 @@ def create_app(settings: ServeSettings) -> FastAPI:
     # ---------------------------------------------------------------- inspect
     @app.post("/api/inspect", summary="Inspect a mesh: counts, defects, units, repair plan, alignment")
     def inspect(mesh: Annotated[UploadFile, File(description="OBJ, PLY, OFF, STL or GLB")]) -> dict[str, Any]:
-        from scantalk.geometry.align import estimate_alignment
-        from scantalk.geometry.inspect import format_report, inspect_mesh
-
         label = display_name(mesh.filename, "mesh")
         job_id, folder = service.store.new_folder()
         labels = {str(folder): job_id}

@@ -14,7 +14,11 @@ from typing import Any
 
 import numpy as np
 
+from scantalk.data.audio import TARGET_SAMPLE_RATE, load_audio
 from scantalk.errors import AudioError, ConfigError, ExportError, MeshError, ScanTalkError
+from scantalk.export.gltf import read_gltf_animation
+from scantalk.geometry.align import axis_vector, rotation_from_up_forward
+from scantalk.geometry.io import read_mesh
 from scantalk.geometry.mesh import Mesh
 from scantalk.serve.settings import AUDIO_EXTENSIONS, MESH_EXTENSIONS, RESULT_FORMATS
 
@@ -60,12 +64,8 @@ def read_input_mesh(path: Path) -> Mesh:
 
     A GLB contributes the rest pose of its first mesh (positions and triangles).
     """
-    from scantalk.geometry.io import read_mesh
-
     if path.suffix.lower() != ".glb":
         return read_mesh(path)
-    from scantalk.export.gltf import read_gltf_animation
-
     try:
         vertices, faces, _ = read_gltf_animation(path)
     except ExportError as exc:
@@ -89,8 +89,6 @@ def check_mesh_size(mesh: Mesh, label: str, max_vertices: int) -> None:
 
 def check_audio(path: Path, label: str, max_audio_s: float) -> float:
     """Decode an uploaded audio file (the CLI's checks) and return its duration in seconds."""
-    from scantalk.data.audio import TARGET_SAMPLE_RATE, load_audio
-
     try:
         wave = load_audio(path)
     except AudioError as exc:
@@ -109,8 +107,6 @@ def check_duration(seconds: float, label: str, max_audio_s: float) -> None:
 def parse_options(fps: Any, units: Any, up: Any, forward: Any, formats: Any,
                   text: Any, max_text_chars: int) -> dict[str, Any]:
     """Validate the job options as the CLI would; returns the worker's option dict."""
-    from scantalk.geometry.align import axis_vector, rotation_from_up_forward
-
     try:
         fps_value = float(fps)
     except (TypeError, ValueError):

@@ -16,7 +16,9 @@ from multiprocessing.connection import Connection
 from pathlib import Path
 from typing import Any
 
+from scantalk.data.audio import load_audio
 from scantalk.errors import AudioError, ScanTalkError
+from scantalk.export import read_npz
 from scantalk.serve.uploads import check_duration, read_input_mesh, relabel
 
 log = logging.getLogger(__name__)
@@ -119,9 +121,6 @@ def _save(anim: Any, folder: Path, fmt: str) -> Path:
 
 def run_export(task: dict[str, Any]) -> dict[str, Any]:
     """Export a finished job's ``result.npz`` to one more format (on first download)."""
-    from scantalk.data.audio import load_audio
-    from scantalk.export import read_npz
-
     folder = Path(task["folder"])
     saved = read_npz(folder / "result.npz")
     report = json.loads((folder / "report.json").read_text())
