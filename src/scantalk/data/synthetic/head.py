@@ -261,3 +261,59 @@ def head_mouth_info(mesh: Mesh) -> dict:
     from scantalk.data.synthetic.rig import locate_mouth
 
     return locate_mouth(mesh).to_json()
+
+
+#: iBUG-68 landmark ids given by :func:`reference_face_arrays` (0-based; 48-67 are the mouth)
+REFERENCE_LANDMARKS: tuple[int, ...] = (8, 30, 36, 39, 42, 45, 48, 51, 54, 57, 62, 66)
+
+
+def reference_face_arrays(resolution: int = 12000, core_points: int = 1500) -> dict[str, np.ndarray]:
+    """The reference face the pose fit registers scans to: our default procedural head (seed 0).
+
+    Returns float64 arrays in the model frame (metres, y up, looking +z): ``core_points`` /
+    ``core_normals`` (N, 3), area-uniform samples of the central face (|x| < 6 cm, chin to
+    forehead, front-facing); ``profile`` (M, 2) the mid-sagittal section as (z, y) every 2 mm;
+    ``landmark_ids`` (K,) iBUG-68 ids and ``landmarks`` (K, 3) their positions; ``nose_tip`` (3,).
+    ``scantalk.geometry.face`` reads them from ``assets/reference_face.npz``, written by
+    ``scripts/make_reference_face.py`` (geometry does not import the data layer).
+    """
+    from scantalk.geometry.face.surface import plane_section, sample_surface
+
+    p = HeadParams()
+    mesh = procedural_head(0, resolution)
+    v, f = mesh.vertices, mesh.faces
+    tri_c = v[f].mean(axis=1)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    core = (np.abs(tri_c[:, 0]) < 0.06) & (tri_c[:, 1] > -0.11) & (tri_c[:, 1] < 0.075) & (n[:, 2] > -0.2)
+    pts, nrm = sample_surface(v, f[core], core_points, seed=0)
+    section = plane_section(v, f, np.array([1.0, 0.0, 0.0]), 0.0, 0.0005)
+    section = section[(section[:, 1] > -0.115) & (section[:, 1] < 0.105)]
+    ys = np.arange(-0.114, 0.104, 0.002)
+    order = np.argsort(section[:, 1])
+    zs = np.interp(ys, section[order, 1], section[order, 2])
+    front = v[:, 2] > 0.0
+    nose = v[np.argmax(v[:, 2])]
+
+    def near(x: float, y: float) -> np.ndarray:
+        cand = np.flatnonzero(front)
+        return v[cand[np.argmin((v[cand, 0] - x) ** 2 + (v[cand, 1] - y) ** 2)]]
+
+    loops = [lp for lp in _boundary_vertex_sets(f) if np.ptp(v[lp, 0]) < 0.1]
+    slit = v[loops[0]]
+    corner_l, corner_r = slit[np.argmin(slit[:, 0])], slit[np.argmax(slit[:, 0])]
+    mid = slit[np.abs(slit[:, 0]) < 0.002]
+    upper_c, lower_c = mid[np.argmax(mid[:, 1])], mid[np.argmin(mid[:, 1])]
+    ex, ey = p.eye_x, 0.022
+    lm = {8: near(0.0, p.chin_y), 30: nose, 36: near(-(ex + 0.014), ey), 39: near(-(ex - 0.012), ey),
+          42: near(ex - 0.012, ey), 45: near(ex + 0.014, ey), 48: corner_l, 51: near(0.0, p.mouth_y + 0.006),
+          54: corner_r, 57: near(0.0, p.mouth_y - 0.007), 62: upper_c, 66: lower_c}
+    ids = np.asarray(REFERENCE_LANDMARKS, dtype=np.int64)
+    return {"core_points": pts, "core_normals": nrm, "profile": np.stack([zs, ys], 1),
+            "landmark_ids": ids, "landmarks": np.stack([lm[int(i)] for i in ids]), "nose_tip": nose}
+
+
+def _boundary_vertex_sets(faces: np.ndarray) -> list[np.ndarray]:
+    from scantalk.geometry.topology import boundary_loops
+
+    return boundary_loops(faces)
