@@ -11,7 +11,8 @@ from scantalk.data.synthetic.articulation import (
 )
 from scantalk.data.synthetic.head import TRIANGULATIONS, HeadParams, procedural_head
 from scantalk.data.synthetic.phonemes import BILABIAL, OPEN_VOWELS
-from scantalk.data.synthetic.rig import FaceRig, boundary_loops, locate_mouth
+from scantalk.data.synthetic.rig import FaceRig, locate_mouth
+from scantalk.geometry.topology import boundary_loops
 from scantalk.errors import ConfigError, MeshError
 from scantalk.geometry.mesh import Mesh
 
@@ -170,7 +171,7 @@ def test_rig_falls_back_to_geometry_on_meshes_with_closed_lips():
     head = procedural_head(seed=1, resolution=2500, triangulation="jitter", mouth_opening=False)
     assert len(boundary_loops(head.faces)) == 1  # only the mask's rim
     rig = FaceRig.build(head)
-    assert rig.mouth.method == "geometry" and not rig.mouth.has_opening
+    assert rig.mouth.method == "lip-line" and not rig.mouth.has_opening
     assert abs(rig.mouth.centre[1] - HeadParams.random(1).mouth_y) < 0.003  # the groove between the lips
     verts = rig.animate(np.array([[0, 0, 0, 0, 0], [1, 0, 0, 0, 0], [0, 0, 1, 0, 0]], float))
     disp = np.linalg.norm(verts - rig.rest[None], axis=-1)

@@ -189,8 +189,10 @@ def boundary_loops(faces: np.ndarray, num_vertices: int | None = None) -> list[n
     """Boundary loops, most edges first, each an array of vertex indices in walking order.
 
     A loop is a connected set of boundary (valence-1) edges. Where boundary vertices have
-    more than two boundary edges (a bow-tie), the loops through that vertex are returned as
-    one group, its vertices in index order. A simple loop has as many edges as vertices.
+    more than two boundary edges (a bow-tie or pinch), the group is split into closed walks
+    along the faces' orientation (at a pinch the first unused edge is taken), each returned as
+    a loop in walking order. A simple loop has as many edges as vertices.
+    This is the one definition of boundary loops in scantalk (inspect, regions, the rig).
     ``num_vertices`` is accepted for signature compatibility and not needed.
     """
     bedges, lab, n = boundary_edge_groups(faces)
@@ -213,9 +215,38 @@ def boundary_loops(faces: np.ndarray, num_vertices: int | None = None) -> list[n
         if np.all(degree[members] == 2):
             loops.append(verts[_walk_cycle(graph, int(members[0]), members.size)])
         else:
-            loops.append(verts[np.sort(members)])
+            loops.extend(_walk_pinched(faces, set(verts[members].tolist())))
     loops.sort(key=lambda x: -x.size)
     return loops
+
+
+def _walk_pinched(faces: np.ndarray, members: set[int]) -> list[np.ndarray]:
+    """Closed walks through a pinched group of boundary edges, along the faces' orientation: from
+    each start, at a vertex with several outgoing boundary edges the first unused one is taken,
+    until the walk is back at its start; walks of under 3 vertices are dropped."""
+    f = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+    topo = edge_topology(f)
+    corner_b = topo.boundary[topo.face_edges]  # (F, 3): is edge k of face f a boundary edge
+    a = f[corner_b]
+    b = f[:, [1, 2, 0]][corner_b]
+    keep = np.array([x in members for x in a.tolist()], dtype=bool)
+    out: dict[int, list[int]] = {}
+    for x, y in zip(a[keep].tolist(), b[keep].tolist()):
+        out.setdefault(x, []).append(y)
+    total = int(keep.sum())
+    walks: list[np.ndarray] = []
+    for start in sorted(out):
+        while out.get(start):
+            walk = [start]
+            cur = out[start].pop(0)
+            steps = 0
+            while cur != start and out.get(cur) and steps < total:
+                walk.append(cur)
+                cur = out[cur].pop(0)
+                steps += 1
+            if cur == start and len(walk) >= 3:
+                walks.append(np.asarray(walk, dtype=np.int64))
+    return walks
 
 
 def _walk_cycle(graph: sp.csr_matrix, start: int, length: int) -> np.ndarray:

@@ -16,7 +16,7 @@ from typing import Any
 
 _EXPORTS = {
     "procedural_head": "head", "HeadParams": "head", "TRIANGULATIONS": "head",
-    "FaceRig": "rig", "locate_mouth": "rig", "MouthFrame": "rig", "boundary_loops": "rig",
+    "FaceRig": "rig", "locate_mouth": "rig", "MouthFrame": "rig",
     "ArkitRig": "arkit",
     "PARAMS": "articulation", "Style": "articulation", "phones_to_tracks": "articulation",
     "articulation_tracks": "articulation", "segments_from_phones": "articulation",

@@ -21,6 +21,7 @@ from scipy.spatial import Delaunay
 
 from scantalk.errors import ConfigError
 from scantalk.geometry.mesh import Mesh
+from scantalk.geometry.topology import boundary_loops
 
 #: the supported triangulations of the parameter domain
 TRIANGULATIONS: tuple[str, ...] = ("grid", "grid-alt", "grid-random", "jitter", "random")
@@ -299,7 +300,7 @@ def reference_face_arrays(resolution: int = 12000, core_points: int = 1500) -> d
         cand = np.flatnonzero(front)
         return v[cand[np.argmin((v[cand, 0] - x) ** 2 + (v[cand, 1] - y) ** 2)]]
 
-    loops = [lp for lp in _boundary_vertex_sets(f) if np.ptp(v[lp, 0]) < 0.1]
+    loops = [lp for lp in boundary_loops(f) if np.ptp(v[lp, 0]) < 0.1]
     slit = v[loops[0]]
     corner_l, corner_r = slit[np.argmin(slit[:, 0])], slit[np.argmax(slit[:, 0])]
     mid = slit[np.abs(slit[:, 0]) < 0.002]
@@ -311,9 +312,3 @@ def reference_face_arrays(resolution: int = 12000, core_points: int = 1500) -> d
     ids = np.asarray(REFERENCE_LANDMARKS, dtype=np.int64)
     return {"core_points": pts, "core_normals": nrm, "profile": np.stack([zs, ys], 1),
             "landmark_ids": ids, "landmarks": np.stack([lm[int(i)] for i in ids]), "nose_tip": nose}
-
-
-def _boundary_vertex_sets(faces: np.ndarray) -> list[np.ndarray]:
-    from scantalk.geometry.topology import boundary_loops
-
-    return boundary_loops(faces)

@@ -4,14 +4,9 @@
 ``rig.displacements(tracks)`` turns (T, 5) articulation tracks (see ``articulation.PARAMS``) into
 (T, V, 3) float32 vertex displacements in metres.
 
-Mouth location (:func:`locate_mouth`), in order of preference:
-1. the mouth-opening boundary loop: among the mesh's boundary loops, the one 2-11 cm wide whose
-   centre is nearest to where a mouth is expected (3.5 cm below and 1.5 cm behind the nose tip,
-   the front-most point of the face);
-2. mouth landmarks (iBUG-68 indices 48/54 corners, 62/66 inner lip centres) when given;
-3. a geometric fallback: the lip line is the groove between the two lip bulges below the nose tip.
-The loop is split at its left- and right-most points (the corners) into the upper and lower lip
-(which side is which is judged from the surface a few edge-rings away from the rims). The lips'
+Mouth location (:func:`locate_mouth`) is the face module's
+(:func:`scantalk.geometry.face.features.locate_mouth`: the opening loop, landmarks, or the lip
+contact line), the same finder ``inspect`` and the animation pipeline use. The lips'
 contact curves (:func:`_contact_arcs`) are where they meet seen from the front: the rims on masks,
 the visible lip edges on FLAME, whose opening loop lies inside the mouth behind rolled-in lips.
 
@@ -39,7 +34,11 @@ import scipy.sparse as sp
 from scipy.sparse.linalg import spsolve
 
 from scantalk.errors import MeshError
+from scantalk.geometry.face.features import MouthFrame
+from scantalk.geometry.face.features import locate_mouth as _locate_mouth
+from scantalk.geometry.face.surface import vertex_normals as _vertex_normals
 from scantalk.geometry.mesh import Mesh
+from scantalk.geometry.topology import boundary_loops
 
 # rig constants (metres / radians)
 JAW_MAX_ANGLE = 0.12
@@ -50,221 +49,15 @@ MOUTH_SIGMA = 0.75    # mouth-area field decay, fraction of the mouth half-width
 TUCK_MAX_RISE = 0.005  # the f/v lower-lip rise is at most this (m)
 
 
-@dataclass
-class MouthFrame:
-    """Where the mouth is: ``centre`` (3,), ``half_width`` (m), corner vertex ids, and the lip arcs.
-
-    ``upper`` / ``lower`` are vertex ids along the upper / lower lip (sorted left to right, corners
-    excluded); ``has_opening`` says whether they come from a real mouth-opening loop.
-    """
-
-    centre: np.ndarray
-    half_width: float
-    corners: tuple[int, int]
-    upper: np.ndarray
-    lower: np.ndarray
-    has_opening: bool
-    method: str
-
-    def to_json(self) -> dict:
-        return {"centre": [round(float(c), 6) for c in self.centre], "half_width": round(self.half_width, 6),
-                "corners": [int(c) for c in self.corners], "upper": [int(i) for i in self.upper],
-                "lower": [int(i) for i in self.lower], "has_opening": self.has_opening, "method": self.method}
-
-    def centre_pair(self, vertices: np.ndarray) -> tuple[int, int]:
-        """(upper, lower) lip vertex ids nearest the mouth's mid-line (for measuring the lip gap)."""
-        xu = np.abs(vertices[self.upper, 0] - self.centre[0])
-        xl = np.abs(vertices[self.lower, 0] - self.centre[0])
-        return int(self.upper[np.argmin(xu)]), int(self.lower[np.argmin(xl)])
-
-
-def boundary_loops(faces: np.ndarray) -> list[np.ndarray]:
-    """Boundary loops of a triangle mesh as ordered vertex-id arrays (non-manifold bits are skipped)."""
-    f = np.asarray(faces, dtype=np.int64)
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    uniq, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    bnd = e[counts[inv] == 1]  # directed boundary edges (orientation of their face)
-    if len(bnd) == 0:
-        return []
-    # walk the directed boundary edges; a vertex with several outgoing edges (a pinch) is left
-    # through its first unused one, so pinched loops come out whole rather than dropped
-    out: dict[int, list[int]] = {}
-    for a, b in bnd.tolist():
-        out.setdefault(a, []).append(b)
-    loops: list[np.ndarray] = []
-    for start in sorted(out):
-        while out.get(start):
-            loop = [start]
-            cur = out[start].pop(0)
-            steps = 0
-            while cur != start and out.get(cur) and steps < len(bnd):
-                loop.append(cur)
-                cur = out[cur].pop(0)
-                steps += 1
-            if cur == start and len(loop) >= 3:
-                loops.append(np.asarray(loop, dtype=np.int64))
-    return loops
-
-
-def _nose_tip(v: np.ndarray) -> np.ndarray:
-    """The front-most point of the face, among points in the middle third of its width and near mid-height."""
-    cx = 0.5 * (v[:, 0].min() + v[:, 0].max())
-    cy = 0.5 * (v[:, 1].min() + v[:, 1].max())
-    width = v[:, 0].max() - v[:, 0].min()
-    mid = (np.abs(v[:, 0] - cx) < width / 6) & (np.abs(v[:, 1] - cy) < 0.05)
-    cand = v[mid] if mid.any() else v
-    return cand[np.argmax(cand[:, 2])]
-
-
-def _ring_mean_y(v: np.ndarray, faces: np.ndarray, arc: np.ndarray, loop: np.ndarray, rings: int = 4) -> float:
-    """Mean height of the vertices within ``rings`` edge-rings of ``arc`` (loop vertices excluded)."""
-    n = len(v)
-    f = faces
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
-    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
-    reach = np.zeros(n, bool)
-    reach[arc] = True
-    for _ in range(rings):
-        reach = reach | (adj @ reach.astype(np.float64) > 0)
-    reach[loop] = False
-    return float(v[reach, 1].mean()) if reach.any() else float(v[arc, 1].mean())
-
-
-def _split_arcs(v: np.ndarray, loop: np.ndarray, faces: np.ndarray | None = None
-                ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
-    xs = v[loop, 0]
-    i0, i1 = int(np.argmin(xs)), int(np.argmax(xs))
-    n = len(loop)
-    a = loop[(i0 + 1 + np.arange((i1 - i0 - 1) % n)) % n]
-    b = loop[(i1 + 1 + np.arange((i0 - i1 - 1) % n)) % n]
-    if len(a) == 0 or len(b) == 0:
-        raise MeshError("mouth loop has no upper or lower lip")
-    # which side is the upper lip: judged by the surface each rim belongs to (a few rings away from
-    # the opening), not by the rims themselves, which can cross when the upper lip overhangs
-    if faces is not None:
-        a_up = _ring_mean_y(v, faces, a, loop) >= _ring_mean_y(v, faces, b, loop)
-    else:
-        a_up = v[a, 1].mean() >= v[b, 1].mean()
-    upper, lower = (a, b) if a_up else (b, a)
-    upper = upper[np.argsort(v[upper, 0], kind="stable")]
-    lower = lower[np.argsort(v[lower, 0], kind="stable")]
-    return upper, lower, (int(loop[i0]), int(loop[i1]))
-
-
 def locate_mouth(mesh: Mesh, landmarks68: np.ndarray | None = None) -> MouthFrame:
-    """Find the mouth of a face mesh in the VOCA frame (see the module docstring for the methods).
-
-    Args:
-        mesh: a triangle mesh (metres, VOCA frame).
-        landmarks68: optional (68,) vertex ids of the iBUG-68 landmarks (used when the mesh has no opening).
+    """Find the mouth of a face mesh in the VOCA frame (:func:`scantalk.geometry.face.features.locate_mouth`).
 
     Raises:
         MeshError: point clouds, or meshes where no mouth can be found.
     """
     if mesh.is_point_cloud:
         raise MeshError(f"{mesh.name}: the rig needs a triangle mesh, got a point cloud")
-    v = mesh.vertices
-    nose = _nose_tip(v)
-    expected = nose + np.array([0.0, -0.035, -0.015])
-    cx = 0.5 * (v[:, 0].min() + v[:, 0].max())
-    z_front = np.quantile(v[:, 2], 0.5)
-    best: tuple[float, np.ndarray] | None = None
-    for loop in boundary_loops(mesh.faces):
-        p = v[loop]
-        w = p[:, 0].max() - p[:, 0].min()
-        h = p[:, 1].max() - p[:, 1].min()
-        c = p.mean(0)
-        # a mouth: 2-11 cm wide, flat, centred left-right, in front, below the eyes
-        if not (0.02 <= w <= 0.11) or h > 0.6 * w or abs(c[0] - cx) > 0.2 * w or c[2] < z_front:
-            continue
-        if c[1] > nose[1] + 0.01 and nose[2] - c[2] < 0.1:
-            continue
-        score = float(c[2]) - 0.2 * abs(float(c[1] - expected[1]))
-        if best is None or score > best[0]:
-            best = (score, loop)
-    if best is not None:
-        upper, lower, corners = _split_arcs(v, best[1], mesh.faces)
-        centre = 0.5 * (v[corners[0]] + v[corners[1]])
-        centre[1] = 0.5 * (v[upper, 1].mean() + v[lower, 1].mean())
-        centre[2] = max(v[upper, 2].max(), v[lower, 2].max())
-        hw = 0.5 * float(v[corners[1], 0] - v[corners[0], 0])
-        return MouthFrame(centre, hw, corners, upper, lower, True, "opening")
-    if landmarks68 is not None:
-        lm = np.asarray(landmarks68, dtype=np.int64).reshape(-1)
-        if lm.shape[0] != 68 or lm.min() < 0 or lm.max() >= len(v):
-            raise MeshError(f"{mesh.name}: landmarks68 must be 68 vertex ids < {len(v)}")
-        corners = (int(lm[48]), int(lm[54]))
-        upper = lm[[61, 62, 63]]
-        lower = lm[[67, 66, 65]]
-        upper = upper[np.argsort(v[upper, 0], kind="stable")]
-        lower = lower[np.argsort(v[lower, 0], kind="stable")]
-        centre = 0.5 * (v[corners[0]] + v[corners[1]])
-        centre[1] = 0.5 * (v[lm[62], 1] + v[lm[66], 1])
-        centre[2] = max(v[lm[62], 2], v[lm[66], 2])
-        return MouthFrame(centre, 0.5 * float(v[corners[1], 0] - v[corners[0], 0]), corners, upper, lower,
-                          False, "landmarks")
-    # geometric fallback: the lip line is the groove between the two lip bulges, below the nose
-    line = _lip_line(v, nose)
-    if line is None:
-        raise MeshError(f"{mesh.name}: cannot locate the mouth (no opening, no landmarks, no lip groove below "
-                        f"the nose); is the mesh in the VOCA frame (metres, y up, +z front)?")
-    hw = 0.025
-    centre = np.array([nose[0], float(np.median(v[line, 1])), float(v[line, 2].max())])
-    return MouthFrame(centre, hw, (int(line[0]), int(line[-1])), line[1:-1], line[1:-1], False, "geometry")
-
-
-def _lip_line(v: np.ndarray, nose: np.ndarray, half_width: float = 0.025, columns: int = 9) -> np.ndarray | None:
-    """Vertex ids along the lip line of a closed mouth, left to right, or None.
-
-    In each of ``columns`` vertical strips across the mouth, the front-most depth z(y) is profiled in
-    1 mm bins between 1.5 and 6.5 cm below the nose tip; the lip line is the deepest point between
-    the two highest bulges (upper and lower lip) at least 6 mm apart.
-    """
-    out = []
-    edges = np.arange(nose[1] - 0.065, nose[1] - 0.015 + 1e-9, 0.001)
-    for x in np.linspace(nose[0] - half_width, nose[0] + half_width, columns):
-        sel = np.nonzero((np.abs(v[:, 0] - x) < 0.003) & (v[:, 1] > edges[0]) & (v[:, 1] < edges[-1])
-                         & (v[:, 2] > nose[2] - 0.05))[0]
-        if len(sel) < 6:
-            continue
-        b = np.clip(np.digitize(v[sel, 1], edges) - 1, 0, len(edges) - 2)
-        prof = np.full(len(edges) - 1, -np.inf)
-        np.maximum.at(prof, b, v[sel, 2])
-        ok = np.isfinite(prof)
-        if ok.sum() < 8:
-            continue
-        yc = 0.5 * (edges[:-1] + edges[1:])
-        prof = np.interp(yc, yc[ok], prof[ok])
-        prof = np.convolve(np.pad(prof, 1, mode="edge"), np.ones(3) / 3, mode="valid")
-        peaks = np.nonzero((prof[1:-1] >= prof[:-2]) & (prof[1:-1] >= prof[2:]))[0] + 1
-        if len(peaks) < 2:
-            continue
-        top = peaks[np.argsort(-prof[peaks], kind="stable")]
-        first = top[0]
-        second = next((q for q in top[1:] if abs(q - first) >= 6), None)
-        if second is None:
-            continue
-        lo, hi = sorted((first, second))
-        groove = lo + int(np.argmin(prof[lo:hi + 1]))
-        target = np.array([x, yc[groove], prof[groove]])
-        out.append(int(sel[np.argmin(np.linalg.norm(v[sel] - target, axis=1))]))
-    if len(out) < 3:
-        return None
-    arr = np.unique(np.asarray(out, dtype=np.int64))
-    return arr[np.argsort(v[arr, 0], kind="stable")] if len(arr) >= 3 else None
-
-
-def _vertex_normals(v: np.ndarray, f: np.ndarray) -> np.ndarray:
-    """(V, 3) area-weighted unit vertex normals (zero for unreferenced vertices)."""
-    fn = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, f[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return n / np.where(norm > 0, norm, 1.0)
+    return _locate_mouth(mesh.vertices, mesh.faces, landmarks68, name=mesh.name)
 
 
 def _contact_arcs(mesh: Mesh, mouth: MouthFrame, w_jaw: np.ndarray, w_mouth: np.ndarray,

@@ -1,0 +1,275 @@
+"""Nose, mouth and lips of a face mesh in the model frame (metres, y up, looking +z).
+
+Every finder here assumes the mesh is already in the model frame: run
+:func:`scantalk.geometry.face.pose.estimate_pose` (or ``scantalk.geometry.align``) first.
+
+* :func:`nose_tip`: the front-most point near the midline between the mouth and the eyes;
+* :func:`face_likeness`: how far that nose stands out of the cheeks (faces: 2-4 cm; a sphere or
+  a plane: under 1 cm);
+* :func:`locate_mouth`, in order of preference:
+
+  1. the **mouth opening**: among ALL boundary loops (one meaning:
+     :func:`scantalk.geometry.topology.boundary_loops`), one 2-11 cm wide, flatter than tall,
+     centred on the nose, 1-7 cm below it and in front: the outer border of a mask and the neck
+     are wider, eye openings lie above the nose. A mesh whose only boundary loop is the mouth
+     slit (a closed sculpted bust) is found like any other;
+  2. **landmarks** (iBUG-68 vertex ids: 48/54 corners, 62/66 inner lip centres) when given;
+  3. the **lip contact line** of a closed mouth: in vertical strips across the mouth, the groove
+     between the two lip bulges below the nose.
+
+  The opening loop is split at its left- and right-most points into the upper and lower lip
+  (which is which is judged from the surface a few edge rings away from the rims).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+
+from scantalk.errors import MeshError
+from scantalk.geometry.topology import boundary_loops
+
+__all__ = ["MouthFrame", "nose_tip", "nose_tip_index", "face_likeness", "locate_mouth", "mouth_opening_loop",
+           "lip_line"]
+
+_MOUTH_WIDTH_M = (0.02, 0.11)
+_BELOW_NOSE_M = (0.01, 0.075)
+
+
+@dataclass
+class MouthFrame:
+    """Where the mouth is: ``centre`` (3,), ``half_width`` (m), corner vertex ids, and the lip arcs.
+
+    ``upper`` / ``lower`` are vertex ids along the upper / lower lip (sorted left to right, corners
+    excluded); ``has_opening`` says whether they come from a real mouth-opening loop; ``method`` is
+    ``"opening"``, ``"landmarks"`` or ``"lip-line"``; ``loop`` the opening's vertex ids (or empty).
+    """
+
+    centre: np.ndarray
+    half_width: float
+    corners: tuple[int, int]
+    upper: np.ndarray
+    lower: np.ndarray
+    has_opening: bool
+    method: str
+    loop: np.ndarray | None = None
+
+    def to_json(self) -> dict:
+        return {"centre": [round(float(c), 6) for c in self.centre], "half_width": round(self.half_width, 6),
+                "corners": [int(c) for c in self.corners], "upper": [int(i) for i in self.upper],
+                "lower": [int(i) for i in self.lower], "has_opening": self.has_opening, "method": self.method}
+
+    def centre_pair(self, vertices: np.ndarray) -> tuple[int, int]:
+        """(upper, lower) lip vertex ids nearest the mouth's mid-line (for measuring the lip gap)."""
+        xu = np.abs(vertices[self.upper, 0] - self.centre[0])
+        xl = np.abs(vertices[self.lower, 0] - self.centre[0])
+        return int(self.upper[np.argmin(xu)]), int(self.lower[np.argmin(xl)])
+
+
+def nose_tip_index(vertices: np.ndarray, candidates: np.ndarray | None = None) -> int:
+    """Vertex id of the nose tip: the front-most (max z) vertex where a nose is in the model frame
+    (|x| < 3 cm, -6 cm < y < 4 cm); else the front-most vertex in the middle third of the width
+    within 5 cm of the bounding box's mid-height; else the front-most vertex."""
+    v = np.asarray(vertices, dtype=np.float64)
+    idx = np.arange(len(v)) if candidates is None else np.asarray(candidates, dtype=np.int64)
+    if idx.size == 0:
+        raise MeshError("no vertices to find a nose on")
+    p = v[idx]
+    near = (np.abs(p[:, 0]) < 0.03) & (p[:, 1] > -0.06) & (p[:, 1] < 0.04)
+    if not near.any():
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        c = 0.5 * (lo + hi)
+        near = (np.abs(p[:, 0] - c[0]) < (hi[0] - lo[0]) / 6) & (np.abs(p[:, 1] - c[1]) < 0.05)
+    sel = idx[near] if near.any() else idx
+    return int(sel[np.argmax(v[sel, 2])])
+
+
+def nose_tip(vertices: np.ndarray) -> np.ndarray:
+    """(3,) position of :func:`nose_tip_index`."""
+    v = np.asarray(vertices, dtype=np.float64)
+    return v[nose_tip_index(v)]
+
+
+def face_likeness(model_vertices: np.ndarray) -> dict[str, float | bool]:
+    """How much the front of a mesh in the model frame looks like a face.
+
+    The nose prominence: along the midline (|x - nose x| < 1 cm), in 1 cm height bins, how far the
+    front-most midline point stands out of the front-most cheek points 3.5 cm to either side (bins
+    whose cheeks lie more than 5 cm behind the front are ignored). Faces measured: 2.4-3.5 cm
+    (FLAME, BIWI, Multiface, ARKit, MediaPipe, SFM, scans, a stylised head); a head-sized sphere:
+    under 1 cm; a plane: 0. ``looks_like_face`` when above 1.5 cm.
+    """
+    v = np.asarray(model_vertices, dtype=np.float64)
+    cx = float(nose_tip(v)[0])
+    front = float(v[:, 2].max())
+    bins = np.floor(v[:, 1] / 0.01).astype(np.int64)
+    mid = np.abs(v[:, 0] - cx) < 0.01
+    left = np.abs(v[:, 0] - cx + 0.035) < 0.008
+    right = np.abs(v[:, 0] - cx - 0.035) < 0.008
+    best = 0.0
+    keys = np.unique(bins[mid])
+    zmax = {}
+    for name, m in (("mid", mid), ("left", left), ("right", right)):
+        z = np.full(keys.size, -np.inf)
+        pos = np.searchsorted(keys, bins[m])
+        ok = (pos < keys.size) & (keys[np.minimum(pos, keys.size - 1)] == bins[m])
+        np.maximum.at(z, pos[ok], v[m, 2][ok])
+        zmax[name] = z
+    cheek = 0.5 * (zmax["left"] + zmax["right"])
+    valid = np.isfinite(cheek) & np.isfinite(zmax["mid"]) & (cheek >= front - 0.05)
+    if valid.any():
+        best = float(np.max(zmax["mid"][valid] - cheek[valid]))
+    best = max(best, 0.0)
+    return {"nose_prominence_m": best, "looks_like_face": bool(best > 0.015)}
+
+
+def mouth_opening_loop(vertices: np.ndarray, faces: np.ndarray, nose: np.ndarray | None = None
+                       ) -> np.ndarray | None:
+    """The boundary loop (ordered vertex ids) that is the mouth opening, or None (see the module docstring)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    nose = nose_tip(v) if nose is None else nose
+    expected = nose + np.array([0.0, -0.035, -0.015])
+    best: tuple[float, np.ndarray] | None = None
+    for loop in boundary_loops(faces):
+        if len(loop) < 6:
+            continue
+        p = v[loop]
+        w = float(np.ptp(p[:, 0]))
+        h = float(np.ptp(p[:, 1]))
+        c = p.mean(0)
+        below = nose[1] - c[1]
+        if not (_MOUTH_WIDTH_M[0] <= w <= _MOUTH_WIDTH_M[1]) or h > 0.6 * w:
+            continue
+        if abs(c[0] - nose[0]) > max(0.2 * w, 0.006) or not (_BELOW_NOSE_M[0] <= below <= _BELOW_NOSE_M[1]):
+            continue
+        if c[2] < nose[2] - 0.07:
+            continue
+        score = -float(np.linalg.norm((c - expected) * np.array([1.0, 1.0, 0.3])))
+        if best is None or score > best[0]:
+            best = (score, loop)
+    return None if best is None else best[1]
+
+
+def _ring_mean_y(v: np.ndarray, faces: np.ndarray, arc: np.ndarray, loop: np.ndarray, rings: int = 4) -> float:
+    """Mean height of the vertices within ``rings`` edge-rings of ``arc`` (loop vertices excluded)."""
+    n = len(v)
+    f = faces
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2], f[:, 1], f[:, 2], f[:, 0]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0], f[:, 0], f[:, 1], f[:, 2]])
+    adj = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    reach = np.zeros(n, bool)
+    reach[arc] = True
+    for _ in range(rings):
+        reach = reach | (adj @ reach.astype(np.float64) > 0)
+    reach[loop] = False
+    return float(v[reach, 1].mean()) if reach.any() else float(v[arc, 1].mean())
+
+
+def _split_arcs(v: np.ndarray, loop: np.ndarray, faces: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
+    xs = v[loop, 0]
+    i0, i1 = int(np.argmin(xs)), int(np.argmax(xs))
+    n = len(loop)
+    a = loop[(i0 + 1 + np.arange((i1 - i0 - 1) % n)) % n]
+    b = loop[(i1 + 1 + np.arange((i0 - i1 - 1) % n)) % n]
+    if len(a) == 0 or len(b) == 0:
+        raise MeshError("mouth loop has no upper or lower lip")
+    # which side is the upper lip: judged by the surface each rim belongs to (a few rings away from
+    # the opening), not by the rims themselves, which can cross when the upper lip overhangs
+    if faces is not None:
+        a_up = _ring_mean_y(v, faces, a, loop) >= _ring_mean_y(v, faces, b, loop)
+    else:
+        a_up = v[a, 1].mean() >= v[b, 1].mean()
+    upper, lower = (a, b) if a_up else (b, a)
+    upper = upper[np.argsort(v[upper, 0], kind="stable")]
+    lower = lower[np.argsort(v[lower, 0], kind="stable")]
+    return upper, lower, (int(loop[i0]), int(loop[i1]))
+
+
+def locate_mouth(vertices: np.ndarray, faces: np.ndarray | None, landmarks68: np.ndarray | None = None,
+                 *, name: str = "<mesh>") -> MouthFrame:
+    """Find the mouth of a face in the model frame (see the module docstring for the methods).
+
+    Args:
+        vertices: (V, 3) model-frame positions (metres).
+        faces: (F, 3) triangles, or None (a point cloud: lip line only).
+        landmarks68: optional (68,) vertex ids of the iBUG-68 landmarks (used when there is no opening).
+        name: the mesh's name for error messages.
+
+    Raises:
+        MeshError: when no mouth can be found.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    nose = nose_tip(v)
+    loop = mouth_opening_loop(v, faces, nose) if faces is not None and len(faces) else None
+    if loop is not None:
+        upper, lower, corners = _split_arcs(v, loop, faces)
+        centre = 0.5 * (v[corners[0]] + v[corners[1]])
+        centre[1] = 0.5 * (v[upper, 1].mean() + v[lower, 1].mean())
+        centre[2] = max(v[upper, 2].max(), v[lower, 2].max())
+        hw = 0.5 * float(v[corners[1], 0] - v[corners[0], 0])
+        return MouthFrame(centre, hw, corners, upper, lower, True, "opening", loop)
+    if landmarks68 is not None:
+        lm = np.asarray(landmarks68, dtype=np.int64).reshape(-1)
+        if lm.shape[0] != 68 or lm.min() < 0 or lm.max() >= len(v):
+            raise MeshError(f"{name}: landmarks68 must be 68 vertex ids < {len(v)}")
+        corners = (int(lm[48]), int(lm[54]))
+        upper = lm[[61, 62, 63]]
+        lower = lm[[67, 66, 65]]
+        upper = upper[np.argsort(v[upper, 0], kind="stable")]
+        lower = lower[np.argsort(v[lower, 0], kind="stable")]
+        centre = 0.5 * (v[corners[0]] + v[corners[1]])
+        centre[1] = 0.5 * (v[lm[62], 1] + v[lm[66], 1])
+        centre[2] = max(v[lm[62], 2], v[lm[66], 2])
+        return MouthFrame(centre, 0.5 * float(v[corners[1], 0] - v[corners[0], 0]), corners, upper, lower,
+                          False, "landmarks")
+    line = lip_line(v, nose)
+    if line is None:
+        raise MeshError(f"{name}: cannot locate the mouth (no opening, no landmarks, no lip groove below "
+                        f"the nose); is the mesh in the model frame (metres, y up, +z front)?")
+    hw = 0.025
+    centre = np.array([nose[0], float(np.median(v[line, 1])), float(v[line, 2].max())])
+    return MouthFrame(centre, hw, (int(line[0]), int(line[-1])), line[1:-1], line[1:-1], False, "lip-line")
+
+
+def lip_line(v: np.ndarray, nose: np.ndarray, half_width: float = 0.025, columns: int = 9) -> np.ndarray | None:
+    """Vertex ids along the lip contact line of a closed mouth, left to right, or None.
+
+    In each of ``columns`` vertical strips across the mouth, the front-most depth z(y) is profiled in
+    1 mm bins between 1.5 and 6.5 cm below the nose tip; the lip line is the deepest point between
+    the two highest bulges (upper and lower lip) at least 6 mm apart.
+    """
+    out = []
+    edges = np.arange(nose[1] - 0.065, nose[1] - 0.015 + 1e-9, 0.001)
+    for x in np.linspace(nose[0] - half_width, nose[0] + half_width, columns):
+        sel = np.nonzero((np.abs(v[:, 0] - x) < 0.003) & (v[:, 1] > edges[0]) & (v[:, 1] < edges[-1])
+                         & (v[:, 2] > nose[2] - 0.05))[0]
+        if len(sel) < 6:
+            continue
+        b = np.clip(np.digitize(v[sel, 1], edges) - 1, 0, len(edges) - 2)
+        prof = np.full(len(edges) - 1, -np.inf)
+        np.maximum.at(prof, b, v[sel, 2])
+        ok = np.isfinite(prof)
+        if ok.sum() < 8:
+            continue
+        yc = 0.5 * (edges[:-1] + edges[1:])
+        prof = np.interp(yc, yc[ok], prof[ok])
+        prof = np.convolve(np.pad(prof, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+        peaks = np.nonzero((prof[1:-1] >= prof[:-2]) & (prof[1:-1] >= prof[2:]))[0] + 1
+        if len(peaks) < 2:
+            continue
+        top = peaks[np.argsort(-prof[peaks], kind="stable")]
+        first = top[0]
+        second = next((q for q in top[1:] if abs(q - first) >= 6), None)
+        if second is None:
+            continue
+        lo, hi = sorted((first, second))
+        groove = lo + int(np.argmin(prof[lo:hi + 1]))
+        target = np.array([x, yc[groove], prof[groove]])
+        out.append(int(sel[np.argmin(np.linalg.norm(v[sel] - target, axis=1))]))
+    if len(out) < 3:
+        return None
+    arr = np.unique(np.asarray(out, dtype=np.int64))
+    return arr[np.argsort(v[arr, 0], kind="stable")] if len(arr) >= 3 else None
