@@ -121,6 +121,10 @@ class Animation:
             return {"meters_per_unit": scale}
         if fmt == "mp4":
             # The model frame looks +z with y up; express those axes in the user's frame.
-            return {"forward": tuple(rotation.T @ [0.0, 0.0, 1.0]), "up": tuple(rotation.T @ [0.0, 1.0, 0.0])}
+            options = {"forward": tuple(rotation.T @ [0.0, 0.0, 1.0]), "up": tuple(rotation.T @ [0.0, 1.0, 0.0])}
+            focus = self.report.get("face", {}).get("focus")
+            if focus is not None:  # frame the face found, not the bounding box (a bust's shoulders)
+                options["focus"] = (tuple(focus["centre"]), float(focus["radius"]))
+            return options
         return {}
 

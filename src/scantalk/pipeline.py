@@ -67,6 +67,51 @@ def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.
     return load_audio_array(np.asarray(audio), SAMPLE_RATE), None
 
 
+def _landmark_points(mesh: Any, landmarks: np.ndarray | None) -> np.ndarray | None:
+    """Landmarks as (K, 3) points in the user's frame (vertex ids refer to the input mesh's order)."""
+    if landmarks is None:
+        return None
+    lm = np.asarray(landmarks)
+    if lm.ndim == 1:
+        if not np.all(np.mod(lm, 1) == 0) or lm.min() < 0 or lm.max() >= mesh.num_vertices:
+            raise MeshError(f"{mesh.name}: landmark vertex ids must be integers in 0..{mesh.num_vertices - 1}")
+        return mesh.vertices[lm.astype(np.int64)]
+    return lm
+
+
+def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, alignment: Any,
+                 warnings: list[str]) -> dict[str, Any]:
+    """Nose, mouth and the face's centre and radius in the user's frame (the video frames it)."""
+    from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
+
+    likeness = face_likeness(model_vertices)
+    if not likeness["looks_like_face"]:
+        warnings.append(
+            f"{name}: does not look like a face in the model frame (no nose found: prominence "
+            f"{likeness['nose_prominence_m'] * 1000:.1f} mm): check --up/--forward/--units or pass --landmarks / "
+            "--transform; the animation will be meaningless on a mesh that is not a face"
+        )
+    nose = nose_tip(model_vertices)
+    out: dict[str, Any] = {**likeness, "nose_tip_model": nose.tolist()}
+    try:
+        mouth = locate_mouth(model_vertices, faces, name=name)
+    except MeshError as exc:
+        out["mouth"] = None
+        warnings.append(f"{name}: {exc}")
+        centre = nose + np.array([0.0, -0.01, -0.03])
+    else:
+        out["mouth"] = {"method": mouth.method, "has_opening": mouth.has_opening,
+                        "centre_model": mouth.centre.tolist(), "half_width_m": mouth.half_width}
+        if not mouth.has_opening:
+            warnings.append(f"{name}: no mouth opening found (lips found by {mouth.method}): the lips will move "
+                            "but cannot part")
+        centre = 0.5 * (nose + mouth.centre) + np.array([0.0, 0.01, -0.03])
+    out["mouth_opening"] = bool(out["mouth"] and out["mouth"]["has_opening"])
+    # the face: a sphere of 13 cm around the point between nose and mouth, in the user's frame
+    out["focus"] = {"centre": alignment.to_user(centre).tolist(), "radius": 0.13 / alignment.scale}
+    return out
+
+
 def animate(
     mesh: Any,
     audio: Any = None,
@@ -81,7 +126,8 @@ def animate(
     up: str | None = None,
     forward: str | None = None,
     transform: np.ndarray | None = None,
-    auto_orient: bool = False,
+    auto_orient: bool = True,
+    landmarks: np.ndarray | None = None,
     repair: bool = True,
     max_vertices: int = DEFAULT_MAX_VERTICES,
     window_s: float = 20.0,
@@ -99,8 +145,9 @@ def animate(
             or None for the embedded default model.
         fps: output frame rate.
         device: torch device for the network.
-        scale, units, up, forward, transform, auto_orient: how to put the mesh into the model
-            frame (see :func:`scantalk.geometry.align.estimate_alignment`).
+        scale, units, up, forward, transform, auto_orient, landmarks: how to put the mesh into
+            the model frame (see :func:`scantalk.geometry.align.estimate_alignment`); ``landmarks``
+            are (68,) or (51,) vertex ids of the input mesh or (K, 3) points in its frame.
         repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
         max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
         window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
@@ -110,8 +157,7 @@ def animate(
         an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
         vertex order.
     """
-    from scantalk.geometry.align import estimate_alignment, face_likeness
-    from scantalk.geometry.inspect import find_mouth_opening
+    from scantalk.geometry.align import estimate_alignment
     from scantalk.geometry.io import read_mesh
     from scantalk.geometry.mesh import Mesh
     from scantalk.geometry.repair import repair_mesh
@@ -150,26 +196,15 @@ def animate(
         )
     align = estimate_alignment(
         work.vertices, work.faces, scale=scale, units=units, up=up, forward=forward,
-        matrix=transform, auto_orient=auto_orient,
+        matrix=transform, auto_orient=auto_orient, landmarks=_landmark_points(user_mesh, landmarks),
     )
     report["alignment"] = align.to_dict()
     template = align.alignment.to_model(work.vertices)
     warnings = report.setdefault("warnings", [])
     warnings.extend(align.warnings)
-    likeness = face_likeness(template)
-    report["face_check"] = likeness
-    if not likeness["looks_like_face"]:
-        warnings.append(
-            f"{user_mesh.name}: does not look like a face in the model frame (no nose found: prominence "
-            f"{likeness['nose_prominence_m'] * 1000:.1f} mm): check --up/--forward/--units; the animation "
-            "will be meaningless on a mesh that is not a face"
-        )
-    mouth = find_mouth_opening(template, work.faces)
-    report["mouth_opening"] = bool(mouth["likely"])
-    if not mouth["likely"]:
-        warnings.append(
-            f"{user_mesh.name}: no mouth opening found ({mouth['reason']}): the lips will move but cannot part"
-        )
+    report["face"] = _face_report(user_mesh.name, template, work.faces, align.alignment, warnings)
+    report["face_check"] = {k: report["face"][k] for k in ("nose_prominence_m", "looks_like_face")}
+    report["mouth_opening"] = report["face"]["mouth_opening"]
     for w in warnings:
         log.warning(w)
 

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from scantalk.errors import MeshError
-from scantalk.geometry.align import Alignment, estimate_alignment, guess_units, rotation_from_up_forward
+from scantalk.geometry.align import Alignment, estimate_alignment, rotation_from_up_forward
+from scantalk.geometry.face import guess_units
 from tests.helpers import icosphere
 
 
@@ -24,7 +25,7 @@ def _face_like() -> tuple[np.ndarray, np.ndarray]:
 
 def test_mesh_already_in_model_frame_is_left_alone():
     v, f = _face_like()
-    res = estimate_alignment(v, f)
+    res = estimate_alignment(v, f, auto_orient=False)
     assert res.alignment.is_identity()
     assert res.units == "m" and res.confident
 
@@ -32,7 +33,7 @@ def test_mesh_already_in_model_frame_is_left_alone():
 @pytest.mark.parametrize("unit,factor", [("mm", 1000.0), ("cm", 100.0)])
 def test_units_are_guessed_and_converted(unit, factor):
     v, f = _face_like()
-    res = estimate_alignment(v * factor + 5.0 * factor, f)
+    res = estimate_alignment(v * factor + 5.0 * factor, f, auto_orient=False)
     assert res.units == unit
     assert res.alignment.scale == pytest.approx(1.0 / factor)
     model = res.alignment.to_model(v * factor + 5.0 * factor)
@@ -53,9 +54,9 @@ def test_suspicious_orientation_is_reported_and_auto_fixed():
     v, f = _face_like()
     r = rotation_from_up_forward(np.array([0, 1.0, 0]), np.array([1.0, 0, 0]))
     user = v @ r  # face now looks along +x
-    res = estimate_alignment(user, f)
+    res = estimate_alignment(user, f, auto_orient=False)
     assert not res.confident and any("mean normal" in w for w in res.warnings)
-    fixed = estimate_alignment(user, f, auto_orient=True)
+    fixed = estimate_alignment(user, f)  # not a face: the pose fit is unsure, the open mask is turned
     n = fixed.alignment.rotation @ np.array([1.0, 0, 0])
     assert n[2] > 0.95
 
@@ -73,9 +74,9 @@ def test_round_trip_points_and_displacements():
 
 def test_unknown_scale_is_rescaled_with_a_warning():
     v, f = _face_like()
-    res = estimate_alignment(v * 3.7, f)  # 0.74 m wide: no unit fits
+    res = estimate_alignment(v * 37, f, auto_orient=False)  # 7.4 units wide: no unit fits
     assert not res.confident and res.warnings
-    width = np.ptp(res.alignment.to_model(v * 3.7)[:, 0])
+    width = np.ptp(res.alignment.to_model(v * 37)[:, 0])
     assert width == pytest.approx(0.19, rel=1e-6)
 
 
@@ -93,8 +94,9 @@ def test_bad_transforms_are_rejected():
         estimate_alignment(np.eye(3), None, up="north")
 
 
-def test_guess_units():
-    assert guess_units(0.25)[:2] == ("m", 1.0)
-    assert guess_units(25.0)[:2] == ("cm", 0.01)
-    assert guess_units(250.0)[:2] == ("mm", 0.001)
-    assert guess_units(7.0)[2] is False
+def test_guess_units_one_rule():
+    assert (guess_units(0.25).unit, guess_units(0.25).scale_to_metres) == ("m", 1.0)
+    assert guess_units(0.6).unit == "m"  # a bust: inspect and animate agree (they disagreed before)
+    assert guess_units(25.0).unit == "cm" and guess_units(25.0).scale_to_metres == 0.01
+    assert guess_units(250.0).unit == "mm"
+    assert guess_units(7.0).unit == "unknown" and guess_units(7.0).scale_to_metres is None

@@ -9,7 +9,7 @@ import pytest
 
 from scantalk.cli import main
 from scantalk.geometry import Mesh, inspect_mesh, read_mesh, write_mesh
-from scantalk.geometry.inspect import format_report, guess_units
+from scantalk.geometry.inspect import format_report, guess_units  # guess_units: re-exported from geometry.face
 from tests.geometry._meshgen import face_with_mouth, two_spheres
 from tests.helpers import icosphere
 
@@ -55,10 +55,10 @@ def test_no_mouth_when_the_hole_is_an_eye():
 
 
 def test_units_guess():
-    assert guess_units(np.array([[0, 0, 0], [0.2, 0.25, 0.2]]))["guess"] == "m"
-    assert guess_units(np.array([[0, 0, 0], [18.0, 20, 10]]))["guess"] == "cm"
-    assert guess_units(np.array([[0, 0, 0], [150.0, 190, 100]]))["guess"] == "mm"
-    assert guess_units(np.array([[0, 0, 0], [1e6, 0, 0]]))["guess"] == "unknown"
+    assert guess_units(np.array([[0, 0, 0], [0.2, 0.25, 0.2]])).unit == "m"
+    assert guess_units(np.array([[0, 0, 0], [18.0, 20, 10]])).unit == "cm"
+    assert guess_units(np.array([[0, 0, 0], [150.0, 190, 100]])).unit == "mm"
+    assert guess_units(np.array([[0, 0, 0], [1e6, 0, 0]])).unit == "unknown"
 
 
 def test_defects_are_counted():

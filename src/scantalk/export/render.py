@@ -264,6 +264,7 @@ class Renderer:
     background: tuple[float, float, float] = (0.16, 0.17, 0.19)
     fill: float = 0.85
     shading: str = "phong"
+    focus: tuple[tuple[float, float, float], float] | None = None  # (centre, radius): frame only these
 
     def __post_init__(self) -> None:
         w, h = int(self.size[0]), int(self.size[1])
@@ -281,6 +282,9 @@ class Renderer:
         rots = [front, side] if self.side_view else [front]
         used = np.unique(self.faces)
         pts = v0[used] if used.size else v0
+        if self.focus is not None:
+            near = np.linalg.norm(pts - np.asarray(self.focus[0], float), axis=1) <= float(self.focus[1])
+            pts = pts[near] if near.sum() >= 3 else pts
         lo, hi = pts.min(0), pts.max(0)
         center = (lo + hi) / 2
         extent = 0.0

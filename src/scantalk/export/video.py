@@ -92,6 +92,7 @@ def write_video(
     side_view: bool = False,
     forward: tuple[float, float, float] = (0.0, 0.0, 1.0),
     up: tuple[float, float, float] = (0.0, 1.0, 0.0),
+    focus: tuple[tuple[float, float, float], float] | None = None,
     shading: str = "phong",
     crf: int = 18,
     preset: str = "veryfast",
@@ -113,6 +114,8 @@ def write_video(
         side_view: add a profile view to the right of the front view.
         forward, up: the face's looking and up directions in the vertices' frame (defaults:
             +z and +y, the FLAME / VOCA frame); the camera is fixed from frame 0's bounding box.
+        focus: ``(centre, radius)`` of the face in the vertices' frame: the camera frames the
+            vertices within that sphere instead of the whole bounding box (a bust's shoulders).
         shading: ``"phong"`` or ``"gouraud"``.
         crf, preset: libx264 quality and speed.
         audio_bitrate: AAC bit rate.
@@ -133,7 +136,7 @@ def write_video(
                                                                                int(size[1]))
     assert anim.faces is not None
     renderer = Renderer(anim.faces, anim.vertices[0], size=wh, side_view=side_view,
-                        forward=tuple(forward), up=tuple(up), shading=shading)
+                        forward=tuple(forward), up=tuple(up), shading=shading, focus=focus)
     height, width, _ = renderer.frame_shape
     cpus = os.cpu_count() or 1
     n_threads = int(threads) if threads is not None else (1 if cpus <= 2 else min(4, cpus - 1))

@@ -8,20 +8,26 @@ position all matter.
 A transform maps user coordinates ``x`` to model coordinates ``y = scale * R @ x + t``.
 Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
 
-:func:`estimate_alignment` decides the transform from explicit choices (``scale``,
-``units``, ``up``, ``forward``, a 4x4 ``matrix``) and, where none is given, from
-heuristics:
+:func:`estimate_alignment` decides the transform, in this order of precedence:
 
-1. units from the largest extent (a head or face is 0.12-0.5 m: an extent of 12-50 means
-   centimetres, 120-500 millimetres); an extent that fits no unit is rescaled to a face
-   width of 0.19 m and reported as unsure;
-2. orientation: kept (y up, +z front is the convention of FLAME, BIWI, Multiface, ARKit,
-   MediaPipe and most exporters) unless ``up``/``forward`` are given; for an open face
-   mask whose area-weighted mean normal points far from +z the orientation is reported
-   as suspicious (and corrected when ``auto_orient=True``);
-3. position: a mesh already in the model frame (metres, x-centred, front-most point at
-   z 0.05-0.11) is left where it is; otherwise it is centred in x, its front-most point
-   put at z = 0.078 and the mean height of its frontal region at y = -0.01.
+1. an explicit 4x4 ``matrix`` (``--transform``);
+2. user landmarks (``--landmarks``: iBUG-68 or FLAME-51 points or vertex ids), fitted by a
+   similarity to the reference face's landmarks;
+3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
+   plane, profile search and ICP with scale against our procedural reference face), used when its
+   confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD`. A fitted rotation within
+   8 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned); the scale is
+   snapped to m / cm / mm when the fit and the size agree within 30 % (or the fit alone within 8 %);
+   otherwise the fitted scale is used as is (a face sized like the reference face);
+4. otherwise the axes as given (``up``/``forward``; default y up, +z front), the units from the size
+   (:func:`scantalk.geometry.face.guess_units`: an extent of 0.1-1 means metres, 10-100 cm,
+   100-1000 mm) and, for an open mask whose mean normal points away from +z, that normal turned
+   onto +z; reported as unsure, with the flags that fix it.
+
+``scale`` / ``units`` override the scale in every case but the matrix. Position: a mesh already in
+the model frame (metres, x-centred, front-most point at z 0.05-0.11) is left where it is; a fitted
+mesh has its nose tip put on the reference's; otherwise it is centred in x, its front-most point
+put at z = 0.078 and the mean height of its frontal region at y = -0.01.
 """
 
 from __future__ import annotations
@@ -29,8 +35,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from scantalk.errors import MeshError
+from scantalk.geometry.face.pose import CONFIDENCE_THRESHOLD, PoseFit, estimate_pose, fit_landmarks, rotation_angle_deg
+from scantalk.geometry.face.reference import reference_face
+from scantalk.geometry.face.units import UNIT_SCALE, UnitsGuess, guess_units, snap_scale
 
 #: Model-frame anchors measured on the training templates (metres).
 NOSE_TIP_Z = 0.078
@@ -43,7 +53,9 @@ _AXES = {
     "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
     "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0),
 }
-_UNIT_SCALE = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+_SNAP_DEG = 8.0
+#: the 24 axis-aligned rotations (the cube's rotation group)
+_AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
 
 
 @dataclass(frozen=True)
@@ -128,6 +140,9 @@ class AlignmentResult:
     confident: bool
     steps: list[str]
     warnings: list[str]
+    confidence: float = 1.0
+    method: str = "axes"
+    pose: dict | None = None
 
     def to_dict(self) -> dict:
         return {
@@ -135,6 +150,9 @@ class AlignmentResult:
             "matrix": self.alignment.matrix().tolist(),
             "units": self.units,
             "confident": self.confident,
+            "confidence": round(float(self.confidence), 4),
+            "method": self.method,
+            "pose_fit": self.pose,
             "steps": list(self.steps),
             "warnings": list(self.warnings),
         }
@@ -164,19 +182,38 @@ def rotation_from_up_forward(up: np.ndarray, forward: np.ndarray) -> np.ndarray:
     return np.stack([x, u, f])
 
 
-def guess_units(extent: float) -> tuple[str, float, bool]:
-    """Largest bounding-box extent -> (units, scale to metres, confident)."""
-    lo, hi = PLAUSIBLE_EXTENT_M
-    for unit, factor in (("m", 1.0), ("cm", 0.01), ("mm", 0.001)):
-        if lo <= extent * factor <= hi:
-            return unit, factor, True
-    return "unknown", FACE_WIDTH / max(extent, 1e-30), False
-
-
 def _mean_normal(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     tri = vertices[faces]
     c = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     return c.sum(axis=0) / max(np.linalg.norm(c, axis=1).sum(), 1e-30)
+
+
+def _axis_snap(rotation: np.ndarray, tolerance_deg: float = _SNAP_DEG) -> np.ndarray | None:
+    """The axis-aligned rotation (one of 24) within ``tolerance_deg`` of ``rotation``, or None."""
+    best = min(_AXIS_ROTATIONS, key=lambda q: rotation_angle_deg(q, rotation))
+    return best if rotation_angle_deg(best, rotation) <= tolerance_deg else None
+
+
+def _explicit_scale(scale: float | None, units: str | None, steps: list[str]) -> tuple[str, float] | None:
+    if scale is not None:
+        if not np.isfinite(scale) or scale <= 0:
+            raise MeshError(f"--scale must be a positive number, got {scale}")
+        steps.append(f"scaled by {float(scale):g} (given)")
+        return "given", float(scale)
+    if units is not None:
+        if units not in UNIT_SCALE:
+            raise MeshError(f"unknown units {units!r}: use one of {sorted(UNIT_SCALE)}")
+        steps.append(f"units {units} (given): scale {UNIT_SCALE[units]:g}")
+        return units, UNIT_SCALE[units]
+    return None
+
+
+def _fitted_units(fit_scale: float, extent_unit: UnitsGuess) -> tuple[str, float]:
+    """The unit when the fit and the size agree (within 30 %), or when the fit alone is within
+    8 % of a unit; else the fitted scale itself."""
+    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.3):
+        return extent_unit.unit, extent_unit.scale_to_metres
+    return snap_scale(fit_scale)
 
 
 def estimate_alignment(
@@ -188,21 +225,31 @@ def estimate_alignment(
     up: str | None = None,
     forward: str | None = None,
     matrix: np.ndarray | None = None,
-    auto_orient: bool = False,
+    landmarks: np.ndarray | None = None,
+    landmark_ids: np.ndarray | None = None,
+    auto_orient: bool = True,
     recentre: bool | None = None,
 ) -> AlignmentResult:
     """Decide the transform that puts a face mesh into the model frame.
 
+    Precedence: an explicit 4x4 ``matrix``; then user ``landmarks``; then the pose fit
+    (:func:`scantalk.geometry.face.estimate_pose`, when ``auto_orient`` and no ``up``/``forward``
+    are given) if it is confident; otherwise the axes as given (default y up, +z front), the
+    units from ``scale``/``units`` or the size, and a recentring. ``scale``/``units`` override
+    the fitted scale in every case.
+
     Args:
         vertices: (V, 3) user-frame positions, any units.
-        faces: (F, 3) triangles (used for the orientation check), or None.
+        faces: (F, 3) triangles, or None (a point cloud).
         scale: explicit factor from user units to metres (overrides ``units``).
         units: ``"m"``, ``"cm"`` or ``"mm"`` (overrides the guess).
-        up, forward: the user's up and facing axes, e.g. ``"+z"`` and ``"-y"``.
+        up, forward: the user's up and facing axes, e.g. ``"+z"`` and ``"-y"`` (no pose fit then).
         matrix: an explicit 4x4 user -> model similarity; overrides everything else.
-        auto_orient: rotate an open face mask whose mean normal is far from +z.
-        recentre: force (True) or forbid (False) moving the mesh; default: move it only
-            when it does not already sit in the model frame.
+        landmarks: (K, 3) user-frame landmark positions, or (K,) vertex ids, of the iBUG-68
+            landmarks ``landmark_ids`` (default: 0..67 for K = 68, FLAME's 51 = 17..67 for K = 51).
+        auto_orient: fit the pose from the geometry (default); False keeps the given axes.
+        recentre: force (True) or forbid (False) moving the mesh; default: move it only when it
+            does not already sit in the model frame.
     """
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 3 or not np.isfinite(v).all():
@@ -212,59 +259,34 @@ def estimate_alignment(
     if matrix is not None:
         al = Alignment.from_matrix(matrix)
         steps.append("used the explicit 4x4 transform")
-        return AlignmentResult(al, "given", True, steps, warnings)
+        return AlignmentResult(al, "given", True, steps, warnings, confidence=1.0, method="transform")
+    given = _explicit_scale(scale, units, steps)
+    extent_unit = guess_units(v)
+    if landmarks is not None:
+        return _from_landmarks(v, landmarks, landmark_ids, given, extent_unit, steps, warnings)
+    fit: PoseFit | None = None
+    if auto_orient and up is None and forward is None and len(v) >= 20:
+        fit = estimate_pose(v, faces)
+        steps.append(f"pose fit ({fit.method}, {fit.candidates} hypotheses, {fit.seconds:.2f} s): confidence "
+                     f"{fit.confidence:.2f}, {100 * fit.inliers:.0f} % of the reference face within 6 mm")
+        if fit.confidence >= CONFIDENCE_THRESHOLD:
+            return _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
+        warnings.append(
+            f"the pose fit is unsure (confidence {fit.confidence:.2f} < {CONFIDENCE_THRESHOLD}): kept the "
+            "axes as they are (y up, face looking +z); if the face is not upright and looking +z, pass "
+            "--up/--forward (e.g. --up +z --forward -y), --landmarks FILE or a 4x4 --transform"
+        )
+    res = _from_axes(v, faces, given, extent_unit, up, forward, auto_orient, recentre, steps,
+                     warnings)
+    if fit is not None:
+        return AlignmentResult(res.alignment, res.units, False, res.steps, res.warnings,
+                               confidence=fit.confidence, method="axes (pose fit unsure)", pose=fit.to_dict())
+    return res
 
-    confident = True
-    extent = float((v.max(0) - v.min(0)).max())
-    if scale is not None:
-        if not np.isfinite(scale) or scale <= 0:
-            raise MeshError(f"--scale must be a positive number, got {scale}")
-        unit_name, s = "given", float(scale)
-        steps.append(f"scaled by {s:g} (given)")
-    elif units is not None:
-        if units not in _UNIT_SCALE:
-            raise MeshError(f"unknown units {units!r}: use one of {sorted(_UNIT_SCALE)}")
-        unit_name, s = units, _UNIT_SCALE[units]
-        steps.append(f"units {units} (given): scale {s:g}")
-    else:
-        unit_name, s, ok = guess_units(extent)
-        if ok:
-            steps.append(f"units guessed as {unit_name} from the extent {extent:.4g}: scale {s:g}")
-        else:
-            confident = False
-            width = float(v[:, 0].max() - v[:, 0].min())
-            s = FACE_WIDTH / max(width, 1e-30)
-            warnings.append(
-                f"the extent {extent:.4g} fits no unit (m, cm, mm) for a head: rescaled to a "
-                f"face width of {FACE_WIDTH} m; pass --scale or --units if this is wrong"
-            )
 
-    if up is not None or forward is not None:
-        r = rotation_from_up_forward(axis_vector(up or "+y"), axis_vector(forward or "+z"))
-        steps.append(f"rotated: up {up or '+y'} -> +y, forward {forward or '+z'} -> +z")
-    else:
-        r = np.eye(3)
-        if faces is not None and len(faces):
-            n = _mean_normal(v, np.asarray(faces))
-            strength = float(np.linalg.norm(n))
-            if strength > 0.3 and n[2] / strength < np.cos(np.radians(45)):
-                direction = n / strength
-                msg = (
-                    f"the mesh's mean normal points along {np.round(direction, 2).tolist()}, not +z: "
-                    "the face may not look +z (y up, +z front expected)"
-                )
-                if auto_orient:
-                    # Rotate the mean normal onto +z, keeping the user's up as close to +y as possible.
-                    up_guess = np.array([0.0, 1.0, 0.0])
-                    if abs(direction @ up_guess) > 0.9:
-                        up_guess = np.array([0.0, 0.0, 1.0])
-                    r = rotation_from_up_forward(up_guess, direction)
-                    steps.append("rotated the mean normal onto +z (auto orientation)")
-                    warnings.append(msg + "; rotated automatically, pass --up/--forward to override")
-                else:
-                    warnings.append(msg + "; pass --up/--forward (or --auto-orient)")
-                confident = False
-
+def _place(v: np.ndarray, s: float, r: np.ndarray, unit_name: str, recentre: bool | None,
+           steps: list[str]) -> np.ndarray:
+    """Translation for scale ``s`` and rotation ``r`` by the size heuristics (see the module docstring)."""
     p = s * v @ r.T
     front = float(p[:, 2].max())
     x_centre = 0.5 * float(p[:, 0].max() + p[:, 0].min())
@@ -280,35 +302,122 @@ def estimate_alignment(
         frontal = p[p[:, 2] > front - 0.03]
         t = np.array([-x_centre, FRONTAL_REGION_Y - float(frontal[:, 1].mean()), NOSE_TIP_Z - front])
         steps.append(f"moved by {np.round(t, 4).tolist()} m (centred, front-most point at z={NOSE_TIP_Z})")
+        return t
+    steps.append("position kept (already in the model frame)")
+    return np.zeros(3)
+
+
+def _from_axes(v: np.ndarray, faces: np.ndarray | None, given: tuple[str, float] | None, extent_unit: UnitsGuess,
+               up: str | None, forward: str | None, mean_normal_fix: bool, recentre: bool | None,
+               steps: list[str], warnings: list[str]) -> AlignmentResult:
+    confident = True
+    if given is not None:
+        unit_name, s = given
+    elif extent_unit.scale_to_metres is not None:
+        unit_name, s = extent_unit.unit, extent_unit.scale_to_metres
+        steps.append(f"units guessed as {unit_name} from the extent {extent_unit.largest_extent:.4g}: scale {s:g}")
     else:
-        t = np.zeros(3)
-        steps.append("position kept (already in the model frame)")
-    return AlignmentResult(Alignment(s, r, t), unit_name, confident, steps, warnings)
+        confident = False
+        unit_name = "unknown"
+        width = float(v[:, 0].max() - v[:, 0].min())
+        s = FACE_WIDTH / max(width, 1e-30)
+        warnings.append(
+            f"the extent {extent_unit.largest_extent:.4g} fits no unit (m, cm, mm) for a head: rescaled to a "
+            f"face width of {FACE_WIDTH} m; pass --scale or --units if this is wrong"
+        )
+    if up is not None or forward is not None:
+        r = rotation_from_up_forward(axis_vector(up or "+y"), axis_vector(forward or "+z"))
+        steps.append(f"rotated: up {up or '+y'} -> +y, forward {forward or '+z'} -> +z")
+    else:
+        r = np.eye(3)
+        if faces is not None and len(faces):
+            n = _mean_normal(v, np.asarray(faces))
+            strength = float(np.linalg.norm(n))
+            if strength > 0.3 and n[2] / strength < np.cos(np.radians(45)):
+                direction = n / strength
+                msg = (
+                    f"the mesh's mean normal points along {np.round(direction, 2).tolist()}, not +z: "
+                    "the face may not look +z (y up, +z front expected)"
+                )
+                if mean_normal_fix:
+                    up_guess = np.array([0.0, 1.0, 0.0])
+                    if abs(direction @ up_guess) > 0.9:
+                        up_guess = np.array([0.0, 0.0, 1.0])
+                    r = rotation_from_up_forward(up_guess, direction)
+                    steps.append("rotated the mean normal onto +z (open mask)")
+                    warnings.append(msg + "; rotated automatically, pass --up/--forward to override")
+                else:
+                    warnings.append(msg + "; pass --up/--forward")
+                confident = False
+    t = _place(v, s, r, unit_name, recentre, steps)
+    return AlignmentResult(Alignment(s, r, t), unit_name, confident, steps, warnings, confidence=float(confident),
+                           method="axes")
 
 
-def face_likeness(model_vertices: np.ndarray) -> dict[str, float | bool]:
-    """How much the front of a mesh in the model frame looks like a face.
+def _from_fit(v: np.ndarray, fit: PoseFit, given: tuple[str, float] | None, extent_unit: UnitsGuess,
+              recentre: bool | None, steps: list[str], warnings: list[str]) -> AlignmentResult:
+    if given is not None:
+        unit_name, s = given
+    else:
+        unit_name, s = _fitted_units(fit.scale, extent_unit)
+        steps.append(f"fitted scale {fit.scale:.4g}" + (f": units {unit_name}" if unit_name != "unknown" else
+                                                        " (no unit: the face is sized like the reference face)"))
+    r = fit.rotation
+    snapped = _axis_snap(r)
+    if snapped is not None:
+        r = snapped
+        steps.append("rotation snapped to the nearest axis-aligned one (within "
+                     f"{_SNAP_DEG:g} degrees)" if not np.allclose(r, np.eye(3)) else "the mesh is upright (y up, +z front)")
+    else:
+        steps.append(f"rotated by {rotation_angle_deg(r, np.eye(3)):.1f} degrees (pose fit)")
+    if np.allclose(r, np.eye(3)) and unit_name in ("m", "given") and recentre is None:
+        t = _place(v, s, r, unit_name, None, steps)
+    else:
+        # keep the point the fit put on the reference's nose tip where the fit put it
+        nose = reference_face().nose_tip
+        anchor = ((nose - fit.translation) @ fit.rotation) / fit.scale
+        t = nose - s * r @ anchor
+        if recentre is False:
+            t = np.zeros(3)
+        steps.append(f"moved by {np.round(t, 4).tolist()} m (the fitted nose tip on the reference's)")
+    return AlignmentResult(Alignment(s, r, t), unit_name, True, steps, warnings, confidence=fit.confidence,
+                           method=fit.method, pose=fit.to_dict())
 
-    Measures the nose prominence: along the midline, in 1 cm height bins, how far the
-    front-most midline point stands out of the front-most cheek points 3.5 cm to either
-    side (bins whose cheeks lie more than 5 cm behind the front are ignored). Faces measured
-    here: 2.4-3.5 cm (FLAME, BIWI, Multiface, ARKit, MediaPipe, SFM, scans, a stylised head);
-    a head-sized sphere: under 1 cm; a plane: 0.
-    """
-    v = np.asarray(model_vertices, dtype=np.float64)
-    front = float(v[:, 2].max())
-    bins = np.floor(v[:, 1] / 0.01).astype(np.int64)
-    best = 0.0
-    mid = np.abs(v[:, 0]) < 0.01
-    left = np.abs(v[:, 0] + 0.035) < 0.008
-    right = np.abs(v[:, 0] - 0.035) < 0.008
-    for b in np.unique(bins[mid]):
-        inb = bins == b
-        zs = [v[inb & m, 2] for m in (mid, left, right)]
-        if any(z.size == 0 for z in zs):
-            continue
-        cheek = 0.5 * (zs[1].max() + zs[2].max())
-        if cheek < front - 0.05:
-            continue
-        best = max(best, float(zs[0].max() - cheek))
-    return {"nose_prominence_m": best, "looks_like_face": bool(best > 0.015)}
+
+def _from_landmarks(v: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarray | None,
+                    given: tuple[str, float] | None, extent_unit: UnitsGuess, steps: list[str],
+                    warnings: list[str]) -> AlignmentResult:
+    lm = np.asarray(landmarks)
+    if lm.ndim == 1:
+        if not np.issubdtype(lm.dtype, np.integer) and not np.all(np.mod(lm, 1) == 0):
+            raise MeshError("landmarks: a 1-D list must hold vertex ids")
+        ids_v = lm.astype(np.int64)
+        if ids_v.min() < 0 or ids_v.max() >= len(v):
+            raise MeshError(f"landmarks: vertex ids must lie in 0..{len(v) - 1}")
+        points = v[ids_v]
+    elif lm.ndim == 2 and lm.shape[1] == 3:
+        points = lm.astype(np.float64)
+    else:
+        raise MeshError(f"landmarks must be (K,) vertex ids or (K, 3) points, got shape {lm.shape}")
+    k = len(points)
+    if landmark_ids is None:
+        if k == 68:
+            landmark_ids = np.arange(68)
+        elif k == 51:
+            landmark_ids = np.arange(17, 68)
+        else:
+            raise MeshError(f"landmarks: {k} given; pass 68 (iBUG) or 51 (FLAME, no jaw line) landmarks")
+    s_fit, r, t, res = fit_landmarks(points, landmark_ids)
+    if given is not None:
+        unit_name, s = given
+    else:
+        unit_name, s = _fitted_units(s_fit, extent_unit)
+    anchor = ((reference_face().nose_tip - t) @ r) / s_fit
+    t = reference_face().nose_tip - s * r @ anchor
+    steps.append(f"fitted {int(np.isin(landmark_ids, reference_face().landmark_ids).sum())} landmarks "
+                 f"(RMS {res * 1000:.1f} mm), units {unit_name}")
+    confident = res < 0.012
+    if not confident:
+        warnings.append(f"the landmarks fit the reference face poorly (RMS {res * 1000:.1f} mm): check their order")
+    return AlignmentResult(Alignment(s, r, t), unit_name, confident, steps, warnings,
+                           confidence=1.0 if confident else 0.0, method="landmarks")

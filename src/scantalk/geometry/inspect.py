@@ -3,57 +3,35 @@
 :func:`inspect_mesh` returns a JSON-serialisable dict; :func:`format_report` renders it as
 text. Heuristics, all documented here:
 
-* **units**: the largest bounding-box extent is compared with a head's size (about 0.25 m);
-  the unit among metres, centimetres and millimetres that brings it closest (in log scale)
-  wins: ~0.2 -> "m", ~20 -> "cm", ~200 -> "mm". ``scale_to_metres`` is the factor to apply.
-  When even the best unit is more than a factor 4 away from a head, the guess is "unknown".
+* **units**: one rule with the pipeline (:func:`scantalk.geometry.face.guess_units`): a largest
+  extent of 0.1-1 means metres, 10-100 centimetres, 100-1000 millimetres, else "unknown";
+* **pose**: the alignment ``scantalk animate`` would use (:func:`scantalk.geometry.align.estimate_alignment`
+  with the pose fit): where the face looks and which way is up in the file, the scale to metres
+  (fitted units), the method and its confidence;
 * **components**: sets of faces connected through edges (a debris island, or a bit hanging
   on the surface by one vertex, is its own component), with their vertex and face counts.
-* **mouth opening**: the mesh is assumed to be roughly in the VOCA frame (x left-right,
-  y up, face looking +z, in any units). A boundary loop is a likely mouth opening when it
-  is not the loop with the longest perimeter (that is the neck or the back of the head),
-  lies in the lower (y below the bounding-box centre + 5%), front (z above the centre) part,
-  on the midline (x within 10% of the width from the centre), and spans 10-50% of the
-  width. Eye openings (off the midline, above) and the neck are rejected. A mesh in another
-  frame (e.g. camera space, rotated) can get a false "no": the candidate loops are listed.
+* **mouth opening** / **mouth**: judged on the mesh put into the model frame by that pose, with
+  the face module's finder (:func:`scantalk.geometry.face.features.mouth_opening_loop`): any
+  boundary loop (also the only one, e.g. a closed bust's mouth slit) 2-11 cm wide, on the
+  midline 1-7.5 cm below the nose and in front; else the lip contact line. Every loop is listed
+  as a candidate with its position relative to the nose.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 
 from scantalk.errors import MeshError
 from scantalk.geometry import topology as T
+from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.face.features import locate_mouth, mouth_opening_loop, nose_tip
+from scantalk.geometry.face.pose import rotation_angle_deg
+from scantalk.geometry.face.units import guess_units
 from scantalk.geometry.mesh import Mesh
 
-__all__ = ["inspect_mesh", "format_report", "guess_units"]
-
-_UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
-_HEAD_SIZE_M = 0.25
-
-
-def guess_units(vertices: np.ndarray) -> dict[str, Any]:
-    """Units guess from the largest bounding-box extent (see the module docstring)."""
-    v = np.asarray(vertices, dtype=np.float64)
-    size = float(np.max(v.max(axis=0) - v.min(axis=0))) if v.size else 0.0
-    if not size > 0:
-        return {"guess": "unknown", "largest_extent": size, "scale_to_metres": None,
-                "reason": "all vertices coincide"}
-    best, best_err = "unknown", math.inf
-    for unit, factor in _UNITS.items():
-        err = abs(math.log10(size * factor / _HEAD_SIZE_M))
-        if err < best_err:
-            best, best_err = unit, err
-    if best_err > math.log10(4.0):
-        return {"guess": "unknown", "largest_extent": size, "scale_to_metres": None,
-                "reason": f"largest extent {size:.4g} is not head-sized in m, cm or mm"}
-    metres = size * _UNITS[best]
-    return {"guess": best, "largest_extent": size, "scale_to_metres": _UNITS[best],
-            "reason": f"largest extent {size:.4g} {best} = {metres:.3g} m, head-sized"}
-
+__all__ = ["inspect_mesh", "format_report", "guess_units", "find_mouth_opening"]
 
 def _components(faces: np.ndarray) -> dict[str, Any]:
     n, patch = T.face_patches(faces)
@@ -81,7 +59,7 @@ def _loops(vertices: np.ndarray, faces: np.ndarray) -> list[dict[str, Any]]:
     for c in range(n):
         vids = np.unique(bedges[order[bounds[c]:bounds[c + 1]]])
         pts = vertices[vids]
-        out.append({"edges": int(count[c]), "perimeter": float(per[c]),
+        out.append({"edges": int(count[c]), "perimeter": float(per[c]), "vertex_ids": vids,
                     "centroid": pts.mean(axis=0).tolist(),
                     "extent": (pts.max(axis=0) - pts.min(axis=0)).tolist(),
                     "simple": bool(vids.size == count[c])})
@@ -89,38 +67,38 @@ def _loops(vertices: np.ndarray, faces: np.ndarray) -> list[dict[str, Any]]:
     return out
 
 
-def _mouth(vertices: np.ndarray, loops: list[dict[str, Any]]) -> dict[str, Any]:
-    lo, hi = vertices.min(axis=0), vertices.max(axis=0)
-    size = np.maximum(hi - lo, np.finfo(float).tiny)
-    centre = (lo + hi) / 2.0
-    if len(loops) < 2:
-        reason = "no boundary loops: closed surface, lips closed" if not loops else \
-            "only one boundary loop (the outer one): lips closed"
-        return {"likely": False, "loop": None, "reason": reason, "candidates": []}
+def _mouth(model: np.ndarray, faces: np.ndarray, loops: list[dict[str, Any]]) -> dict[str, Any]:
+    """The mouth opening among ``loops`` (dicts of :func:`_loops`, longest first), judged in the model frame."""
+    if not loops:
+        return {"likely": False, "loop": None, "reason": "no boundary loops: closed surface, lips closed",
+                "candidates": []}
+    nose = nose_tip(model)
+    found = mouth_opening_loop(model, faces, nose)
+    bedges, lab, _ = T.boundary_edge_groups(faces)
     candidates = []
-    for i, loop in enumerate(loops[1:], start=1):
-        rel = (np.asarray(loop["centroid"]) - centre) / size
-        width = loop["extent"][0] / size[0]
-        checks = {"midline": abs(rel[0]) < 0.10, "lower": rel[1] < 0.05, "front": rel[2] > 0.0,
-                  "size": 0.10 <= width <= 0.50}
-        candidates.append({"loop": i, "edges": loop["edges"], "relative_position": np.round(rel, 3).tolist(),
-                           "relative_width": round(float(width), 3),
-                           "passes": [k for k, ok in checks.items() if ok]})
-        if all(checks.values()):
-            return {"likely": True, "loop": i, "edges": loop["edges"], "perimeter": loop["perimeter"],
-                    "reason": "a mouth-sized boundary loop on the midline in the lower front of the face "
-                              "(assuming y up, face towards +z)", "candidates": candidates}
-    return {"likely": False, "loop": None,
-            "reason": "no inner boundary loop of mouth size on the midline in the lower front (assuming y up, "
-                      "face towards +z): lips closed, or the mesh is in another frame",
-            "candidates": candidates}
+    hit = None
+    for i, loop in enumerate(loops):
+        pts = model[loop["vertex_ids"]]
+        rel = pts.mean(axis=0) - nose
+        candidates.append({"loop": i, "edges": loop["edges"], "below_nose_m": round(float(-rel[1]), 4),
+                           "off_midline_m": round(float(abs(rel[0])), 4),
+                           "width_m": round(float(np.ptp(pts[:, 0])), 4)})
+        if found is not None and hit is None and np.isin(found, loop["vertex_ids"]).all():
+            hit = i
+    if hit is None:
+        return {"likely": False, "loop": None,
+                "reason": "no boundary loop is mouth-sized (2-11 cm wide), on the midline, 1-7.5 cm below the nose "
+                          "and in front: lips closed (or the pose was not found)", "candidates": candidates}
+    single = " (the only boundary loop)" if len(loops) == 1 else ""
+    return {"likely": True, "loop": hit, "edges": loops[hit]["edges"], "perimeter": loops[hit]["perimeter"],
+            "reason": f"a mouth-sized boundary loop on the midline below the nose{single}", "candidates": candidates}
 
 
-def find_mouth_opening(vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
-    """Whether the mesh has a mouth opening (a mouth-sized inner boundary loop on the midline in the
-    lower front; assumes y up, face towards +z): ``{"likely", "loop", "reason", "candidates", ...}``."""
-    return _mouth(np.asarray(vertices, dtype=np.float64), _loops(np.asarray(vertices, dtype=np.float64),
-                                                                  np.asarray(faces, dtype=np.int64)))
+def find_mouth_opening(model_vertices: np.ndarray, faces: np.ndarray) -> dict[str, Any]:
+    """Whether a mesh in the model frame has a mouth opening: ``{"likely", "loop", "reason", "candidates", ...}``."""
+    v = np.asarray(model_vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    return _mouth(v, f, _loops(v, f))
 
 
 def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
@@ -150,7 +128,7 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
         "point_cloud": mesh.is_point_cloud,
         "bbox": {"min": lo.tolist(), "max": hi.tolist(), "size": (hi - lo).tolist(),
                  "diagonal": float(np.linalg.norm(hi - lo))},
-        "units": guess_units(v[np.isfinite(v).all(axis=1)]),
+        "units": guess_units(v[np.isfinite(v).all(axis=1)]).to_dict(),
     }
     warnings: list[str] = []
     if not finite:
@@ -172,7 +150,10 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
         loops = _loops(v, f)
         info["boundary_loops"] = {"count": len(loops), "edges": [lp["edges"] for lp in loops],
                                   "perimeters": [lp["perimeter"] for lp in loops]}
-        info["mouth_opening"] = _mouth(v, loops)
+        align = _pose(v, f, info, warnings) if finite else None
+        model = align.alignment.to_model(v) if align is not None else v
+        info["mouth_opening"] = _mouth(model, f, loops)
+        info["mouth"] = _mouth_summary(model, f, align)
         info["non_manifold_edges"] = int(topo.non_manifold.sum())
         info["non_manifold_vertices"] = int(T.non_manifold_vertices(f, mesh.num_vertices, topo).size)
         info["unreferenced_vertices"] = int((~T.referenced_mask(f, mesh.num_vertices)).sum())
@@ -189,6 +170,8 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
             warnings.append(f"{info['components']['count']} components")
         if not info["mouth_opening"]["likely"]:
             warnings.append("no mouth opening found: the lips can move but not part")
+    if mesh.is_point_cloud and finite and mesh.num_vertices >= 20:
+        _pose(v, None, info, warnings)
     if info["units"]["guess"] not in ("m", "unknown"):
         warnings.append(f"units look like {info['units']['guess']}: scale by {info['units']['scale_to_metres']} "
                         "to metres (the model works in metres)")
@@ -212,9 +195,42 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
     return info
 
 
+def _pose(v: np.ndarray, f: np.ndarray | None, info: dict[str, Any], warnings: list[str]) -> Any:
+    """Run the alignment the animation pipeline runs; put its pose, units and confidence in ``info``."""
+    try:
+        align = estimate_alignment(v, f)
+    except MeshError as exc:
+        info["pose"] = {"error": str(exc)}
+        return None
+    al = align.alignment
+    forward = al.rotation.T @ np.array([0.0, 0.0, 1.0])
+    up = al.rotation.T @ np.array([0.0, 1.0, 0.0])
+    info["pose"] = {"method": align.method, "confidence": align.confidence, "confident": align.confident,
+                    "units": align.units, "scale_to_metres": al.scale,
+                    "rotation_deg": round(rotation_angle_deg(al.rotation, np.eye(3)), 2),
+                    "face_looks_along": np.round(forward, 3).tolist(), "up_is": np.round(up, 3).tolist(),
+                    "matrix": al.matrix().tolist(), "steps": align.steps}
+    warnings.extend(align.warnings)
+    return align
+
+
+def _mouth_summary(model: np.ndarray, f: np.ndarray, align: Any) -> dict[str, Any] | None:
+    try:
+        mouth = locate_mouth(model, f)
+    except MeshError as exc:
+        return {"found": False, "reason": str(exc)}
+    centre = align.alignment.to_user(mouth.centre) if align is not None else mouth.centre
+    return {"found": True, "method": mouth.method, "has_opening": mouth.has_opening,
+            "centre": np.round(centre, 6).tolist(), "half_width_m": round(mouth.half_width, 4)}
+
+
 def _longest2(v: np.ndarray, f: np.ndarray) -> np.ndarray:
     a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
     return np.max(np.stack([((b - a) ** 2).sum(1), ((c - b) ** 2).sum(1), ((a - c) ** 2).sum(1)], 1), axis=1)
+
+
+def _fmt(x: list[float]) -> str:
+    return "(" + ", ".join(f"{float(c):.3g}" for c in x) + ")"
 
 
 def format_report(info: dict[str, Any]) -> str:
@@ -236,6 +252,9 @@ def format_report(info: dict[str, Any]) -> str:
         lines.append(f"  boundary loops: {bl['count']}" + (f" (edges: {lens})" if bl["count"] else ""))
         mo = info["mouth_opening"]
         lines.append(f"  mouth opening: {'likely' if mo['likely'] else 'not found'} ({mo['reason']})")
+        m = info.get("mouth")
+        if m:
+            lines.append(f"  mouth: {'found by ' + m['method'] + ' at ' + _fmt(m['centre']) if m['found'] else m['reason']}")
         lines.append(f"  non-manifold edges: {info['non_manifold_edges']}, non-manifold vertices: "
                      f"{info['non_manifold_vertices']}")
         lines.append(f"  unreferenced vertices: {info['unreferenced_vertices']}, duplicate vertices: "
@@ -246,6 +265,13 @@ def format_report(info: dict[str, Any]) -> str:
                      + ("" if o["consistent"] else f" ({o['inconsistent_edges']} edges)"))
     else:
         lines.append(f"  duplicate points: {info['duplicate_vertices']}")
+    pose = info.get("pose")
+    if pose and "error" not in pose:
+        sure = "confident" if pose["confident"] else "UNSURE"
+        lines.append(f"  pose: {pose['method']}, confidence {pose['confidence']:.2f} ({sure}); face looks along "
+                     f"{_fmt(pose['face_looks_along'])}, up is {_fmt(pose['up_is'])} in the file "
+                     f"(rotation {pose['rotation_deg']:.1f} deg); scale to metres {pose['scale_to_metres']:.4g} "
+                     f"(units {pose['units']})")
     rep = info.get("repair")
     if rep is not None:
         if rep.get("changed") is None:

@@ -13,8 +13,8 @@ Published mask files (``../shared/data/MANIFEST.md``, "masks"), read by :func:`r
 Every reader validates the indices against the mesh's vertex count when it is given.
 
 For a topology without masks, :func:`find_lip_and_upper_regions` derives both regions in the VOCA frame (y up,
-face looking +z; any scale): the lips around the mouth-opening boundary loop when the mesh has one (found by
-:func:`boundary_loops`), else around the mouth found on the mid-sagittal profile below the nose tip; the upper
+face looking +z; any scale): the lips around the mouth-opening boundary loop when the mesh has one (the face module's
+:func:`~scantalk.geometry.face.features.mouth_opening_loop`, the same finder as inspect and the rig), else around the mouth found on the mid-sagittal profile below the nose tip; the upper
 face (forehead, eyes, nose) as the front of the face between the bottom of the nose and the forehead. The result
 says which method was used (``derived=True``). numpy / scipy only.
 """
@@ -31,6 +31,9 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from scantalk.errors import DataError, MeshError
+from scantalk.geometry.face.features import mouth_opening_loop, nose_tip_index
+from scantalk.geometry.face.units import guess_units
+from scantalk.geometry.topology import boundary_loops
 
 __all__ = [
     "read_vertex_mask",
@@ -188,26 +191,6 @@ def _edges(faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return np.unique(e, axis=0, return_counts=True)
 
 
-def boundary_loops(faces: np.ndarray, num_vertices: int) -> list[np.ndarray]:
-    """Vertex sets of the boundary loops (edges used by one face), largest first.
-
-    Each loop is a connected component of the boundary-edge graph (vectorised; vertices where loops touch merge
-    them into one component), returned as sorted vertex indices.
-    """
-    f = np.asarray(faces, dtype=np.int64)
-    if f.size == 0:
-        return []
-    edges, counts = _edges(f)
-    b = edges[counts == 1]
-    if b.size == 0:
-        return []
-    adj = sp.coo_matrix((np.ones(len(b)), (b[:, 0], b[:, 1])), shape=(num_vertices, num_vertices))
-    _, labels = connected_components(adj + adj.T, directed=False)
-    bv = np.unique(b)
-    loops = [bv[labels[bv] == lab] for lab in np.unique(labels[bv])]
-    return sorted(loops, key=len, reverse=True)
-
-
 def _components(faces: np.ndarray, num_vertices: int) -> np.ndarray:
     f = np.asarray(faces, dtype=np.int64)
     rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
@@ -241,39 +224,6 @@ class Regions:
             "lip_mask": self.lip_source, "upper_mask": self.upper_source, "derived": self.derived,
             "lip_vertices": int(self.lip_idx.size), "upper_vertices": int(self.upper_idx.size), **self.details,
         }
-
-
-def _mouth_from_loops(v: np.ndarray, faces: np.ndarray, diag: float) -> np.ndarray | None:
-    """The boundary loop that is the mouth opening: central in x, small, the most frontal such loop."""
-    loops = boundary_loops(faces, v.shape[0])
-    if len(loops) == 0:
-        return None
-    cx = 0.5 * (v[:, 0].min() + v[:, 0].max())
-    width = float(np.ptp(v[:, 0]))
-    best, best_z = None, -np.inf
-    for loop in loops:
-        p = v[loop]
-        c = p.mean(axis=0)
-        extent = np.ptp(p, axis=0)
-        if len(loop) < 6 or abs(c[0] - cx) > 0.12 * width:
-            continue
-        if extent[0] > 0.6 * width or np.linalg.norm(extent) > 0.5 * diag:  # outer boundary / neck
-            continue
-        if extent[0] < 1.2 * extent[1]:  # a mouth is wider than tall
-            continue
-        if c[2] > best_z:
-            best, best_z = loop, c[2]
-    return best
-
-
-def _nose_tip(v: np.ndarray, candidates: np.ndarray, cx: float, width: float, above_y: float | None) -> int:
-    sel = candidates[np.abs(v[candidates, 0] - cx) < 0.12 * width]
-    if above_y is not None:
-        higher = sel[v[sel, 1] > above_y]
-        sel = higher if higher.size else sel
-    if sel.size == 0:
-        sel = candidates
-    return int(sel[np.argmax(v[sel, 2])])
 
 
 def _mouth_from_profile(v: np.ndarray, cand: np.ndarray, tip: int, diag: float) -> tuple[np.ndarray, float]:
@@ -331,20 +281,21 @@ def find_lip_and_upper_regions(
         raise MeshError(f"cannot find face regions on an array of shape {v.shape}")
     f = None if faces is None or len(faces) == 0 else np.asarray(faces, dtype=np.int64)
     diag = float(np.linalg.norm(np.ptp(v, axis=0)))
-    cx = 0.5 * (v[:, 0].min() + v[:, 0].max())
-    width = float(np.ptp(v[:, 0]))
-    loop = _mouth_from_loops(v, f, diag) if f is not None else None
+    # the face module's finders work in metres: scale a mesh in cm / mm for them (indices do not change)
+    to_m = guess_units(v).scale_to_metres or 1.0
+    vm = v * to_m
+    loop = mouth_opening_loop(vm, f) if f is not None else None
     if f is not None:
         labels = _components(f, v.shape[0])
         face_label = labels[loop[0]] if loop is not None else int(np.argmax(np.bincount(labels)))
         comp = np.flatnonzero(labels == face_label)
     else:
         comp = np.arange(v.shape[0])
+    tip = nose_tip_index(vm, comp)
     if loop is not None:
         p = v[loop]
         mouth = p.mean(axis=0)
         mouth_w = float(np.ptp(p[:, 0]))
-        tip = _nose_tip(v, comp, cx, width, mouth[1])
         d = float(v[tip, 1] - mouth[1])
         # lips: vertices near the opening, within an ellipse around it, in front of the mouth corners
         from scipy.spatial import cKDTree
@@ -355,7 +306,6 @@ def find_lip_and_upper_regions(
         lip = comp[near & front]
         method = "mouth-loop"
     else:
-        tip = _nose_tip(v, comp, cx, width, None)
         mouth, d = _mouth_from_profile(v, comp, tip, diag)
         dx = (v[comp, 0] - mouth[0]) / (1.2 * d * lip_scale)
         dy = (v[comp, 1] - mouth[1]) / (np.where(v[comp, 1] > mouth[1], 0.5, 0.65) * d * lip_scale)

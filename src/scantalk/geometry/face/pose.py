@@ -419,8 +419,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     rot = u @ vt
     return PoseFit(float(scale), rot, translation, _confidence(inl, margin), inl, rms, float(margin), float(sym),
                    method, candidates=len(inits), seconds=time.perf_counter() - t0,
-                   details={"truncated_cost_mm": round(cost * 1000, 3),
-                            "fits": [(q[0], q[1] / r0, q[2], q[4], q[6]) for q in fits]})
+                   details={"truncated_cost_mm": round(cost * 1000, 3)})
 
 
 def fit_landmarks(points: np.ndarray, ibug_ids: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
