@@ -39,7 +39,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     g.add_argument("--up", default=None, help="the mesh's up axis, e.g. +z (default +y)")
     g.add_argument("--forward", default=None, help="the axis the face looks along, e.g. -y (default +z)")
     g.add_argument("--transform", type=Path, default=None, help="text or .npy file with a 4x4 mesh-to-model matrix")
-    g.add_argument("--auto-orient", action="store_true", help="rotate open face masks whose normals do not face +z")
+    g.add_argument("--landmarks", type=Path, default=None,
+                   help="text or .npy file: 68 (iBUG) or 51 (FLAME) landmarks as vertex ids or x y z rows")
+    g.add_argument("--auto-orient", action=argparse.BooleanOptionalAction, default=True,
+                   help="fit the pose from the geometry (default); --no-auto-orient keeps the axes as given")
     g.add_argument("--no-repair", action="store_true", help="skip scan repair (not recommended for scans)")
     g.add_argument("--max-vertices", type=int, default=250_000, help="refuse larger meshes (default 250000)")
     a = p.add_argument_group("audio windows")
@@ -63,6 +66,19 @@ def _read_transform(path: Path) -> np.ndarray:
     if m.size != 16:
         raise ConfigError(f"{path}: a transform needs 16 numbers (4x4), found {m.size}")
     return m.reshape(4, 4)
+
+
+def _read_landmarks(path: Path) -> np.ndarray:
+    try:
+        lm = np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read landmarks ({exc})") from None
+    lm = np.asarray(lm, dtype=np.float64)
+    if lm.ndim == 2 and lm.shape[1] == 1:
+        lm = lm[:, 0]
+    if not (lm.ndim == 1 or (lm.ndim == 2 and lm.shape[1] == 3)) or len(lm) not in (51, 68):
+        raise ConfigError(f"{path}: landmarks must be 68 or 51 vertex ids or x y z rows, got shape {lm.shape}")
+    return lm.astype(np.int64) if lm.ndim == 1 else lm
 
 
 def _check_output(path: Path, overwrite: bool) -> None:
@@ -108,6 +124,7 @@ def run(args: argparse.Namespace) -> int:
             forward=args.forward,
             transform=_read_transform(args.transform) if args.transform else None,
             auto_orient=args.auto_orient,
+            landmarks=_read_landmarks(args.landmarks) if args.landmarks else None,
             repair=not args.no_repair,
             max_vertices=args.max_vertices,
             window_s=args.window,

@@ -312,3 +312,19 @@ def reference_face_arrays(resolution: int = 12000, core_points: int = 1500) -> d
     ids = np.asarray(REFERENCE_LANDMARKS, dtype=np.int64)
     return {"core_points": pts, "core_normals": nrm, "profile": np.stack([zs, ys], 1),
             "landmark_ids": ids, "landmarks": np.stack([lm[int(i)] for i in ids]), "nose_tip": nose}
+
+
+def sculpted_bust(seed: int = 0, resolution: int = 4000, triangulation: str = "grid") -> Mesh:
+    """A procedural head whose mask rim is capped by a fan to a point 6 cm behind it, so that its
+    ONLY boundary loop is the mouth slit (like a sculpted bust with an open mouth)."""
+    head = procedural_head(seed, resolution, triangulation)
+    v, f = head.vertices, head.faces
+    rim = max(boundary_loops(f), key=len)
+    directed = set(zip(f.reshape(-1).tolist(), f[:, [1, 2, 0]].reshape(-1).tolist()))
+    apex = len(v)
+    a, b = rim, np.roll(rim, -1)
+    forward = np.array([(int(x), int(y)) in directed for x, y in zip(a, b)])
+    cap = np.where(forward[:, None], np.stack([b, a, np.full_like(a, apex)], 1),
+                   np.stack([a, b, np.full_like(a, apex)], 1))
+    centre = v[rim].mean(axis=0) + np.array([0.0, 0.0, -0.06])
+    return Mesh(np.concatenate([v, centre[None]]), np.concatenate([f, cap]).astype(np.int64))

@@ -1,0 +1,98 @@
+"""The face module: pose from geometry alone, landmarks, units, mouth (incl. a single-loop slit), reference asset."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from scantalk.data.synthetic.head import procedural_head, reference_face_arrays, sculpted_bust
+from scantalk.geometry import Mesh
+from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.face import CONFIDENCE_THRESHOLD, estimate_pose, fit_landmarks
+from scantalk.geometry.face.features import locate_mouth, nose_tip
+from scantalk.geometry.face.pose import rotation_angle_deg
+from scantalk.geometry.face.reference import reference_face
+from scantalk.geometry.inspect import inspect_mesh
+from scantalk.geometry.topology import boundary_loops
+from tests.helpers import icosphere
+
+
+def _pose(seed: int) -> tuple[np.ndarray, float, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return Rotation.random(random_state=seed).as_matrix(), float(10 ** rng.uniform(-1, 1)), rng.normal(size=3)
+
+
+@pytest.mark.parametrize("case", [0, 1])
+def test_pose_of_a_rotated_scaled_moved_head_is_recovered(case):
+    head = procedural_head(seed=5 * case, resolution=2500, triangulation=("grid", "random")[case])
+    r, k, t = _pose(case + 10)
+    user = (k * 1000.0) * head.vertices @ r.T + t  # millimetres x an arbitrary factor
+    fit = estimate_pose(user, head.faces)
+    assert rotation_angle_deg(fit.rotation, r.T) < 5.0
+    assert fit.scale == pytest.approx(1.0 / (1000.0 * k), rel=0.1)
+    assert fit.confidence >= CONFIDENCE_THRESHOLD
+    assert np.isfinite(fit.translation).all()
+
+
+def test_a_sphere_is_not_a_confident_face_and_the_warning_names_the_flags():
+    v, f = icosphere(3, 0.1)
+    fit = estimate_pose(v, f)
+    assert fit.confidence < CONFIDENCE_THRESHOLD
+    res = estimate_alignment(v, f)
+    assert not res.confident and res.method.startswith("axes")
+    assert any("--up/--forward" in w and "--landmarks" in w and "--transform" in w for w in res.warnings)
+
+
+def test_alignment_uses_the_fit_and_snaps_units_and_upright_rotations():
+    head = procedural_head(seed=2, resolution=2500)
+    # z up, looking -y, millimetres: a common scanner export
+    r = Rotation.from_euler("x", -90, degrees=True).as_matrix()
+    user = 1000.0 * head.vertices @ r.T
+    res = estimate_alignment(user, head.faces)
+    assert res.confident and res.units == "mm" and res.alignment.scale == pytest.approx(0.001)
+    np.testing.assert_allclose(res.alignment.rotation, r.T, atol=1e-9)  # snapped to the axis-aligned rotation
+    upright = estimate_alignment(head.vertices, head.faces)
+    assert upright.alignment.is_identity() and upright.units == "m"
+
+
+def test_transform_and_landmarks_override_the_fit():
+    head = procedural_head(seed=0, resolution=2500)
+    m = np.diag([2.0, 2.0, 2.0, 1.0])
+    assert estimate_alignment(head.vertices, head.faces, matrix=m).method == "transform"
+    ref = reference_face()
+    r, k, t = _pose(3)
+    pts = (ref.landmarks - t) @ r / k  # user points that map onto the reference's landmarks
+    s, rot, tr, res = fit_landmarks(pts, ref.landmark_ids)
+    assert res < 1e-9 and s == pytest.approx(k) and rotation_angle_deg(rot, r) < 1e-6
+    lm68 = np.zeros((68, 3))
+    lm68[ref.landmark_ids] = pts
+    al = estimate_alignment(head.vertices, head.faces, landmarks=lm68[ref.landmark_ids],
+                            landmark_ids=ref.landmark_ids)
+    assert al.method == "landmarks" and rotation_angle_deg(al.alignment.rotation, r) < 1e-6
+
+
+def test_a_bust_whose_only_boundary_loop_is_the_mouth_slit():
+    bust = sculpted_bust(seed=1, resolution=3000)
+    assert len(boundary_loops(bust.faces)) == 1
+    mouth = locate_mouth(bust.vertices, bust.faces)
+    assert mouth.method == "opening" and mouth.has_opening
+    assert abs(mouth.centre[1] - (-0.045)) < 0.01
+    r, _, t = _pose(4)
+    info = inspect_mesh(Mesh(bust.vertices @ r.T * 100.0 + t, bust.faces), repair=False)  # cm, rotated
+    assert info["mouth_opening"]["likely"] is True and "only boundary loop" in info["mouth_opening"]["reason"]
+    assert info["pose"]["confident"] and info["pose"]["units"] == "cm"
+    assert info["mouth"]["method"] == "opening"
+
+
+def test_closed_lips_give_the_lip_line():
+    head = procedural_head(seed=1, resolution=3000, mouth_opening=False)
+    mouth = locate_mouth(head.vertices, head.faces)
+    assert mouth.method == "lip-line" and abs(mouth.centre[1] + 0.045) < 0.006
+
+
+def test_reference_asset_is_current():
+    fresh = reference_face_arrays()
+    ref = reference_face()
+    for name in ("core_points", "core_normals", "profile", "landmarks", "nose_tip"):
+        np.testing.assert_allclose(getattr(ref, name), fresh[name], atol=1e-9, err_msg=name)
