@@ -248,3 +248,26 @@ def test_cli_accepts_forward_minus_axis_and_stores_an_absolute_audio_path(face, 
     assert rc == 0
     saved = read_npz(tmp_path / "out.npz")
     assert Path(saved.audio_path).is_absolute() and Path(saved.audio_path) == tmp_path / "speech.wav"
+
+
+def test_a_mesh_in_any_pose_animates_like_the_upright_one(tiny_model_dir):
+    """The pose fit puts an arbitrarily rotated, scaled and moved head into the same model frame,
+    so the animation in the user's frame is the upright one carried along (within 5 % of the motion)."""
+    from scipy.spatial.transform import Rotation
+
+    from scantalk.data.synthetic.head import procedural_head
+
+    head = procedural_head(seed=0, resolution=1500, triangulation="random")  # another mesh of the reference
+    wave = (_speech(0.6), 16000)
+    upright = animate(head, wave, model=tiny_model_dir)
+    assert upright.report["alignment"]["confident"]
+    r = Rotation.random(random_state=7).as_matrix()
+    k, t = 250.0, np.array([12.0, -40.0, 7.0])  # quarter-millimetre units, moved
+    user = Mesh(k * head.vertices @ r.T + t, head.faces)
+    turned = animate(user, wave, model=tiny_model_dir)
+    assert turned.report["alignment"]["confident"]
+    motion = upright.vertices - head.vertices[None].astype(np.float32)
+    back = ((turned.vertices - user.vertices[None].astype(np.float32)) @ r.astype(np.float32)) / k
+    scale = float(np.abs(motion).max())
+    assert scale > 0
+    assert float(np.abs(back - motion).max()) < 0.05 * scale

@@ -97,7 +97,7 @@ def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, align
         mouth = locate_mouth(model_vertices, faces, name=name)
     except MeshError as exc:
         out["mouth"] = None
-        warnings.append(f"{name}: {exc}")
+        warnings.append(f"no mouth opening found ({exc}): the lips will move but cannot part")
         centre = nose + np.array([0.0, -0.01, -0.03])
     else:
         out["mouth"] = {"method": mouth.method, "has_opening": mouth.has_opening,
