@@ -86,7 +86,7 @@ def test_morph_animation_round_trip(tmp_path, ext):
     for t in prim.targets:  # morph-target POSITION accessors must carry min / max
         assert gltf.accessors[_target_position(t)].min is not None
     weights = accessor(gltf, gltf.animations[0].samplers[0].output)
-    assert np.abs(weights).max() <= 1.0 + 1e-6
+    assert weights.min() >= -1e-6 and weights.max() <= 1.0 + 1e-6  # Blender clamps below 0
     extras = gltf.extras["scantalk"]
     assert extras["audio"]["uri"] == "speech.wav" and "cannot embed audio" in extras["audio"]["note"]
     assert any("cannot embed audio" in n for n in res.notes)

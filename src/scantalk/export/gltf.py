@@ -1,11 +1,12 @@
 """glTF 2.0 (``.gltf`` with an embedded base64 buffer, or binary ``.glb``) with morph-target animation.
 
-A per-frame vertex cache is stored compactly as a PCA basis: the base mesh is the mean shape,
-each of the K morph targets is one principal displacement field (``POSITION`` deltas), and the
+A per-frame vertex cache is stored compactly as a PCA basis: the base mesh is the mean shape
+(offset so that weights are non-negative), each of the K morph targets is one principal displacement field (``POSITION`` deltas), and the
 animation drives the K mesh weights per frame (``LINEAR`` sampler, times ``t / fps`` seconds).
 K is the smallest number of components whose reconstruction error (max over frames and
 vertices of the Euclidean vertex error, after float32 storage) is within ``max_error``, capped
-at ``max_targets``. Targets are scaled so every weight lies in [-1, 1]; the mesh's default
+at ``max_targets``. Targets are scaled and the base offset so every weight lies in [0, 1] (the
+range Blender's importer keeps without clamping shape-key sliders); the mesh's default
 weights are frame 0's, so viewers that ignore animations show the first frame.
 
 glTF 2.0 core has no audio: the audio file is **referenced** (a relative URI) in the root
@@ -48,9 +49,10 @@ class PCABasis:
     """A PCA compression of a vertex animation.
 
     Attributes:
-        base: (V, 3) float32 mean shape.
-        targets: (K, V, 3) float32 displacement fields (scaled so |weights| <= 1).
-        weights: (T, K) float32 per-frame weights.
+        base: (V, 3) float32 shape where every weight is 0 (the mean shape moved by each
+            component's lowest weight).
+        targets: (K, V, 3) float32 displacement fields (scaled so every weight lies in [0, 1]).
+        weights: (T, K) float32 per-frame weights in [0, 1].
         max_error: max over frames/vertices of |reconstruction - input| (input units).
         rms_error: root-mean-square vertex error (input units).
     """
@@ -147,11 +149,15 @@ def pca_basis(vertices: np.ndarray, *, max_error: float, max_targets: int = 64) 
                 lo = mid + 1
     k = hi
     w = coords[:, :k].astype(np.float64)
-    scale = np.abs(w).max(axis=0) if k else np.zeros(0)
-    scale[scale == 0] = 1.0
-    targets = (axes[:k] * scale[:, None]).astype(np.float32)
-    weights = (w / scale).astype(np.float32)
-    base32 = base.astype(np.float32)
+    # Map each component's weight range [lo, hi] onto [0, 1] (the offset moves into the base):
+    # Blender's glTF importer sets shape-key sliders from the default weights only and clamps
+    # animated values to [slider_min, 1], so negative weights would be cut off there.
+    lo_w = w.min(axis=0) if k else np.zeros(0)
+    span = (w.max(axis=0) - lo_w) if k else np.zeros(0)
+    span[span == 0] = 1.0
+    targets = (axes[:k] * span[:, None]).astype(np.float32)
+    weights = ((w - lo_w) / span).astype(np.float32)
+    base32 = (base + lo_w @ axes[:k].astype(np.float64)).astype(np.float32)
     # error of what is stored (float32 base, targets, weights), in frame chunks to bound memory
     emax, sq = 0.0, 0.0
     for lo_t in range(0, t, 64):
