@@ -25,6 +25,7 @@ COMMANDS: dict[str, str] = {
     "import-checkpoint": "scantalk.cli.import_checkpoint",
     "synth": "scantalk.cli.synth",
     "head": "scantalk.cli.head",
+    "blender-addon": "scantalk.cli.blender_addon",
 }
 
 

@@ -48,6 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
     v.add_argument("--resolution", type=int, default=None, help="video size in pixels per view (default 512)")
+    p.add_argument("--solve-blendshapes", action="store_true",
+                   help="MESH is a rig (.glb/.gltf with named morph targets): animate its neutral and write "
+                        "per-frame shape weights to -o (.csv in the ARKit / Live Link Face layout for "
+                        "ARKit-named shapes, .json otherwise)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
@@ -92,9 +96,19 @@ def run(args: argparse.Namespace) -> int:
             bar.n = done
             bar.refresh()
 
+    rig = None
+    mesh_input = args.mesh
+    if args.solve_blendshapes:
+        from scantalk.export.blendshapes import read_gltf_rig
+        from scantalk.geometry.mesh import Mesh
+
+        if args.output.suffix.lower() not in (".csv", ".json"):
+            raise ExportError(f"{args.output}: --solve-blendshapes writes .csv (ARKit) or .json weights")
+        rig = read_gltf_rig(args.mesh)
+        mesh_input = Mesh(rig.neutral, rig.faces, source=args.mesh)
     try:
         anim = animate(
-            args.mesh,
+            mesh_input,
             args.audio,
             text=args.text,
             voice=args.voice,
@@ -116,6 +130,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+    if rig is not None:
+        return _write_rig_weights(args, anim, rig)
     options = {}
     if args.side_view:
         options["side_view"] = True
@@ -136,4 +152,21 @@ def run(args: argparse.Namespace) -> int:
             f"wrote {out}: {anim.num_frames} frames at {anim.fps:g} fps, {anim.vertices.shape[1]} vertices "
             f"({anim.duration_s:.1f} s of speech in {t['total_s']:.1f} s)"
         )
+    return 0
+
+
+def _write_rig_weights(args: argparse.Namespace, anim, rig) -> int:
+    """--solve-blendshapes: solve the rig's weights for the animation and write them."""
+    from scantalk.export.blendshapes import solve_blendshapes, write_blendshape_weights
+
+    solve = solve_blendshapes(anim.vertices, rig, anim.fps)
+    result = write_blendshape_weights(args.output, solve, overwrite=args.overwrite)
+    summary = {"file": str(result.path), "format": result.format, "shapes": list(solve.names),
+               "frames": int(solve.weights.shape[0]), "fps": solve.fps, "rms_error": solve.rms_error,
+               "motion_rms": solve.motion_rms, "relative_error": solve.relative_error}
+    if args.json:
+        print(json.dumps({**summary, **anim.report}, indent=2, default=str))
+    else:
+        print(f"wrote {result.path}: {len(solve.names)} shape weights x {solve.weights.shape[0]} frames at "
+              f"{solve.fps:g} fps (re-synthesis error {100 * solve.relative_error:.1f} % of the motion's RMS)")
     return 0

@@ -19,7 +19,9 @@ import base64
 import logging
 import os
 from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -337,17 +339,12 @@ _COMPONENT_DTYPES = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u
 _TYPE_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
-def read_gltf_animation(path: str | os.PathLike[str]
-                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Read the morph-target animation of the first mesh of a glTF / GLB file.
-
-    Returns:
-        (vertices (T, V, 3) float32 at the key times of the first ``weights`` channel (or the
-        rest pose, T = 1), faces (F, 3) int64 or None, times (T,) float32 seconds).
+def open_gltf(path: str | os.PathLike[str]) -> tuple[Any, Callable[[int], np.ndarray]]:
+    """Load a glTF / GLB file: ``(gltf, accessor)`` where ``accessor(i)`` returns accessor ``i``
+    as an array ((N,) for scalars, (N, width) otherwise, in the stored dtype).
 
     Raises:
-        ExportError: unreadable file or an unsupported layout (sparse accessors, external
-            buffers).
+        ExportError: no such file, unreadable, no mesh or buffer.
     """
     import pygltflib as g
 
@@ -368,21 +365,48 @@ def read_gltf_animation(path: str | os.PathLike[str]
     else:
         blob = (p.parent / uri).read_bytes()
 
+    def view_rows(view_index: int, offset: int, count: int, dt: np.dtype, width: int) -> np.ndarray:
+        view = gltf.bufferViews[view_index]
+        start = (view.byteOffset or 0) + (offset or 0)
+        stride = view.byteStride or dt.itemsize * width
+        raw = np.frombuffer(blob, np.uint8, count=stride * (count - 1) + dt.itemsize * width,
+                            offset=start)
+        rows = np.lib.stride_tricks.as_strided(raw, (count, dt.itemsize * width), (stride, 1))
+        return np.ascontiguousarray(rows).view(dt).reshape(count, width)
+
     def acc(i: int) -> np.ndarray:
         a = gltf.accessors[i]
-        if a.sparse is not None or a.bufferView is None:
-            raise ExportError(f"{p}: sparse accessors are not supported")
-        view = gltf.bufferViews[a.bufferView]
         dt = np.dtype(_COMPONENT_DTYPES[a.componentType])
         width = _TYPE_WIDTH[a.type]
-        start = (view.byteOffset or 0) + (a.byteOffset or 0)
-        stride = view.byteStride or dt.itemsize * width
-        raw = np.frombuffer(blob, np.uint8, count=stride * (a.count - 1) + dt.itemsize * width,
-                            offset=start)
-        rows = np.lib.stride_tricks.as_strided(raw, (a.count, dt.itemsize * width), (stride, 1))
-        out = np.ascontiguousarray(rows).view(dt).reshape(a.count, width)
+        if a.bufferView is None:
+            out = np.zeros((a.count, width), dt)
+        else:
+            out = view_rows(a.bufferView, a.byteOffset, a.count, dt, width)
+        if a.sparse is not None:  # e.g. Blender's exporter writes sparse morph targets
+            sp_ = a.sparse
+            idx = view_rows(sp_.indices.bufferView, sp_.indices.byteOffset, sp_.count,
+                            np.dtype(_COMPONENT_DTYPES[sp_.indices.componentType]), 1)[:, 0]
+            vals = view_rows(sp_.values.bufferView, sp_.values.byteOffset, sp_.count, dt, width)
+            out = out.copy()
+            out[idx.astype(np.int64)] = vals
         return out if width > 1 else out[:, 0]
 
+    return gltf, acc
+
+
+def read_gltf_animation(path: str | os.PathLike[str]
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Read the morph-target animation of the first mesh of a glTF / GLB file.
+
+    Returns:
+        (vertices (T, V, 3) float32 at the key times of the first ``weights`` channel (or the
+        rest pose, T = 1), faces (F, 3) int64 or None, times (T,) float32 seconds).
+
+    Raises:
+        ExportError: unreadable file, no mesh or buffer.
+    """
+    p = Path(path)
+    gltf, acc = open_gltf(p)
     prim = gltf.meshes[0].primitives[0]
     base = acc(prim.attributes.POSITION).astype(np.float64)
     faces = acc(prim.indices).reshape(-1, 3).astype(np.int64) if prim.indices is not None else None

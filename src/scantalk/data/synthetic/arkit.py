@@ -22,21 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from scantalk.errors import DataError, MeshError
+from scantalk.export.blendshapes import ARKIT_NAMES
 from scantalk.geometry.mesh import Mesh
-
-#: the 52 ARKit blendshape names, in Apple's documented order
-ARKIT_NAMES: tuple[str, ...] = (
-    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
-    "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
-    "eyeSquintRight", "eyeWideRight", "jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose",
-    "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight", "mouthSmileLeft", "mouthSmileRight",
-    "mouthFrownLeft", "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft",
-    "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
-    "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
-    "mouthUpperUpRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight",
-    "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft", "noseSneerRight", "tongueOut",
-)
-
 
 @dataclass
 class ArkitRig:
@@ -78,6 +65,27 @@ class ArkitRig:
         travel = float(np.linalg.norm(jaw, axis=1).max())
         scale = min(1.0, chin_travel / travel) if travel > 0 else 1.0
         return ArkitRig(neutral, tuple(names), delta, scale)
+
+    @staticmethod
+    def procedural(mesh: Mesh) -> "ArkitRig":
+        """An ARKit-named rig built on any face mesh (VOCA frame, metres) from the procedural
+        mouth rig (:class:`~scantalk.data.synthetic.rig.FaceRig`), no third-party data:
+        jawOpen (jaw = 1), mouthClose (closure against the open jaw), mouthPucker (rounding x 2),
+        mouthStretchLeft / Right (spreading on each side, x > 0 is the subject's left) and
+        mouthRollLower (the f/v tuck)."""
+        from scantalk.data.synthetic.rig import FaceRig
+
+        rig = FaceRig.build(mesh)
+        unit = np.array([[1, 0, 0, 0, 0], [1, 1, 0, 0, 0], [0, 0, 1, 0, 0], [0, 0, 0, 1, 0],
+                         [0, 0, 0, 0, 1]], dtype=np.float64)
+        jaw, jaw_close, rnd, spread, tuck = rig.displacements(unit).astype(np.float64)
+        side = 1.0 / (1.0 + np.exp(-(mesh.vertices[:, 0] - rig.mouth.centre[0]) / (0.15 * rig.mouth.half_width)))
+        shapes = {"jawOpen": jaw, "mouthClose": jaw_close - jaw, "mouthPucker": 2.0 * rnd,
+                  "mouthStretchLeft": spread * side[:, None] / 0.35,
+                  "mouthStretchRight": spread * (1.0 - side)[:, None] / 0.35,
+                  "mouthRollLower": tuck / 0.75}
+        names = tuple(n for n in ARKIT_NAMES if n in shapes)
+        return ArkitRig(mesh, names, np.stack([shapes[n] for n in names]), 1.0)
 
     def weights(self, tracks: np.ndarray) -> np.ndarray:
         """(T, 5) articulation tracks -> (T, K) blendshape weights in [0, 1], in ``self.names`` order."""

@@ -1,0 +1,390 @@
+"""Drive a user's rig: per-frame blendshape weights that reproduce a vertex animation.
+
+A rig is a neutral mesh plus K shapes (ARKit's 52, Blender shape keys, glTF morph targets),
+stored as deltas ``shape - neutral``. :func:`solve_blendshapes` finds weights ``w`` (T, K) in
+[0, 1] minimising, over all frames at once,
+
+    sum_t || B w_t - d_t ||^2  +  smoothness * s * sum_t || w_t - w_{t-1} ||^2  +  ridge * s * ||w||^2
+
+where ``d_t`` are the animation's displacements from the neutral, ``B`` the (3V, K) delta
+matrix and ``s = trace(B^T B) / K`` makes the two weights independent of the rig's size. The
+data term is reduced to K rows per frame with a thin QR of ``B`` (exact), so the whole bounded
+least-squares problem is one sparse (T K) x (T K) system for :func:`scipy.optimize.lsq_linear`;
+no loop over frames.
+
+Outputs (:func:`write_blendshape_weights`):
+
+* ``.csv`` in the layout of ARKit face capture as recorded by Live Link Face: ``Timecode``
+  (``HH:MM:SS:FF.mmm`` at the animation's fps), ``BlendShapeCount`` (52) and the 52 ARKit
+  names in ARKit order, capitalised as Live Link Face writes them (``EyeBlinkLeft``, ...); shapes
+  the rig lacks are 0. Only for ARKit-named rigs;
+* ``.json`` for any rig: ``{"fps", "names", "times", "weights"}``.
+
+Rigs are read from glTF / GLB (:func:`read_gltf_rig`: the first mesh's base positions and named
+morph targets, ``mesh.extras.targetNames`` as Blender writes them) and written with
+:func:`write_gltf_rig`.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scantalk.errors import ExportError
+from scantalk.export._common import ExportResult, atomic_file, validate_animation
+
+#: the 52 ARKit blendshape names, in Apple's documented order
+ARKIT_NAMES: tuple[str, ...] = (
+    "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
+    "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
+    "eyeSquintRight", "eyeWideRight", "jawForward", "jawLeft", "jawRight", "jawOpen", "mouthClose",
+    "mouthFunnel", "mouthPucker", "mouthLeft", "mouthRight", "mouthSmileLeft", "mouthSmileRight",
+    "mouthFrownLeft", "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft",
+    "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+    "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+    "mouthUpperUpRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft", "browOuterUpRight",
+    "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft", "noseSneerRight", "tongueOut",
+)
+_ARKIT_INDEX = {n.lower(): i for i, n in enumerate(ARKIT_NAMES)}
+
+
+def arkit_index(name: str) -> int | None:
+    """Position of ``name`` in :data:`ARKIT_NAMES` (case-insensitive, ``_L``/``_R`` not mapped)."""
+    return _ARKIT_INDEX.get(name.lower())
+
+
+@dataclass(frozen=True)
+class BlendshapeRig:
+    """A neutral mesh and K named shapes.
+
+    Attributes:
+        names: K shape names.
+        neutral: (V, 3) float64 neutral positions (the rig's units; metres for glTF).
+        deltas: (K, V, 3) float64 ``shape - neutral``.
+        faces: (F, 3) int64 triangles of the neutral, or None.
+        source: where the rig was read from (messages).
+    """
+
+    names: tuple[str, ...]
+    neutral: np.ndarray
+    deltas: np.ndarray
+    faces: np.ndarray | None = None
+    source: str = "<rig>"
+
+    def __post_init__(self) -> None:
+        d = np.asarray(self.deltas, dtype=np.float64)
+        n = np.asarray(self.neutral, dtype=np.float64)
+        if n.ndim != 2 or n.shape[1] != 3:
+            raise ExportError(f"{self.source}: rig neutral must be (V, 3), got {n.shape}")
+        if d.ndim != 3 or d.shape[1:] != n.shape or d.shape[0] != len(self.names):
+            raise ExportError(f"{self.source}: rig deltas must be (K={len(self.names)}, {n.shape[0]}, 3), "
+                              f"got {d.shape}")
+        if d.shape[0] == 0:
+            raise ExportError(f"{self.source}: the rig has no shapes (morph targets / shape keys)")
+        if len(set(self.names)) != len(self.names):
+            raise ExportError(f"{self.source}: duplicate shape names in the rig")
+        if not (np.isfinite(d).all() and np.isfinite(n).all()):
+            raise ExportError(f"{self.source}: the rig has NaN or inf positions")
+        object.__setattr__(self, "deltas", d)
+        object.__setattr__(self, "neutral", n)
+
+    @property
+    def is_arkit(self) -> bool:
+        """True when every shape has an ARKit name (case-insensitive)."""
+        return all(arkit_index(n) is not None for n in self.names)
+
+    def synthesize(self, weights: np.ndarray) -> np.ndarray:
+        """(T, K) weights -> (T, V, 3) float32 positions ``neutral + sum_k w_k delta_k``."""
+        w = np.asarray(weights, dtype=np.float64)
+        k, v = self.deltas.shape[:2]
+        flat = w @ self.deltas.reshape(k, v * 3)
+        return (self.neutral.reshape(1, -1) + flat).reshape(-1, v, 3).astype(np.float32)
+
+
+@dataclass
+class BlendshapeSolve:
+    """Weights that reproduce an animation with a rig.
+
+    Attributes:
+        names: K shape names (the rig's order).
+        weights: (T, K) float32 in [0, 1].
+        fps: frames per second.
+        rms_error: RMS vertex error of the re-synthesised animation (rig units).
+        motion_rms: RMS vertex displacement of the animation from the neutral (rig units).
+        info: solver details (iterations, status, smoothness, ridge).
+    """
+
+    names: tuple[str, ...]
+    weights: np.ndarray
+    fps: float
+    rms_error: float
+    motion_rms: float
+    info: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def relative_error(self) -> float:
+        """``rms_error / motion_rms`` (0 when the animation does not move)."""
+        return self.rms_error / self.motion_rms if self.motion_rms > 0 else 0.0
+
+
+def solve_blendshapes(
+    vertices: np.ndarray,
+    rig: BlendshapeRig,
+    fps: float = 30.0,
+    *,
+    smoothness: float = 0.02,
+    ridge: float = 1e-4,
+    vertex_weights: np.ndarray | None = None,
+) -> BlendshapeSolve:
+    """Per-frame bounded weights (0..1, temporally smoothed) reproducing ``vertices`` with ``rig``.
+
+    Args:
+        vertices: (T, V, 3) positions in the rig's vertex order and units.
+        rig: the neutral and shapes.
+        fps: frames per second of the animation (kept in the result).
+        smoothness: weight of the first-difference penalty on the weights, relative to the
+            rig's mean squared shape size (0 = independent frames).
+        ridge: small penalty on the weights' size (makes redundant shapes well-posed).
+        vertex_weights: (V,) non-negative importance per vertex (e.g. 1 on the mouth region).
+
+    Raises:
+        ExportError: vertex counts differ, or non-finite input.
+    """
+    import scipy.sparse as sp
+    from scipy.optimize import lsq_linear
+
+    anim = validate_animation(vertices, None, fps, path=rig.source)
+    t, v = anim.num_frames, anim.num_vertices
+    k = len(rig.names)
+    if v != rig.neutral.shape[0]:
+        raise ExportError(f"{rig.source}: the rig has {rig.neutral.shape[0]} vertices, the animation {v}")
+    disp = anim.vertices.astype(np.float64) - rig.neutral[None]
+    b_mat = rig.deltas.reshape(k, v * 3).T  # (3V, K)
+    d_mat = disp.reshape(t, v * 3).T  # (3V, T)
+    if vertex_weights is not None:
+        vw = np.asarray(vertex_weights, dtype=np.float64)
+        if vw.shape != (v,) or not np.isfinite(vw).all() or (vw < 0).any():
+            raise ExportError(f"{rig.source}: vertex_weights must be (V,) finite and >= 0")
+        sw = np.repeat(np.sqrt(vw), 3)[:, None]
+        b_mat, d_mat = b_mat * sw, d_mat * sw
+    q, r = np.linalg.qr(b_mat)  # B = Q R: ||B w - d||^2 = ||R w - Q^T d||^2 + const
+    rhs = (q.T @ d_mat).T  # (T, K)
+    scale = float(np.trace(r.T @ r)) / k or 1.0
+    blocks = [sp.kron(sp.identity(t, format="csr"), sp.csr_matrix(r))]
+    targets = [rhs.reshape(-1)]
+    if smoothness > 0 and t > 1:
+        diff = sp.diags([-np.ones(t - 1), np.ones(t - 1)], [0, 1], shape=(t - 1, t))
+        blocks.append(np.sqrt(smoothness * scale) * sp.kron(diff, sp.identity(k)))
+        targets.append(np.zeros((t - 1) * k))
+    if ridge > 0:
+        blocks.append(np.sqrt(ridge * scale) * sp.identity(t * k))
+        targets.append(np.zeros(t * k))
+    a = sp.vstack(blocks, format="csr")
+    res = lsq_linear(a, np.concatenate(targets), bounds=(0.0, 1.0), method="trf",
+                     lsmr_tol="auto", max_iter=200)
+    w = np.clip(res.x.reshape(t, k), 0.0, 1.0)
+    recon = rig.synthesize(w).astype(np.float64)
+    err = recon - anim.vertices
+    rms = float(np.sqrt(np.mean(np.sum(err * err, axis=2))))
+    motion = float(np.sqrt(np.mean(np.sum(disp * disp, axis=2))))
+    info = {"status": int(res.status), "iterations": int(res.nit), "smoothness": smoothness,
+            "ridge": ridge, "shapes": k, "frames": t}
+    return BlendshapeSolve(tuple(rig.names), w.astype(np.float32), float(anim.fps), rms, motion, info)
+
+
+def region_error(reconstruction: np.ndarray, target: np.ndarray, neutral: np.ndarray,
+                 indices: np.ndarray) -> dict[str, float]:
+    """RMS error of ``reconstruction`` vs ``target`` (T, V, 3) on ``indices``, and the motion's RMS
+    there (``target - neutral``); ``relative`` = error / motion."""
+    idx = np.asarray(indices, dtype=np.int64)
+    e = np.asarray(reconstruction, np.float64)[:, idx] - np.asarray(target, np.float64)[:, idx]
+    m = np.asarray(target, np.float64)[:, idx] - np.asarray(neutral, np.float64)[None, idx]
+    err = float(np.sqrt(np.mean(np.sum(e * e, axis=2))))
+    mot = float(np.sqrt(np.mean(np.sum(m * m, axis=2))))
+    return {"rms_error": err, "motion_rms": mot, "relative": err / mot if mot > 0 else 0.0}
+
+
+def _timecode(frame: int, fps: float) -> str:
+    """Live Link Face style ``HH:MM:SS:FF.mmm`` for ``frame`` at ``fps`` (FF = frame in the second)."""
+    seconds = frame / fps
+    whole = int(np.floor(seconds + 1e-9))
+    ff = (seconds - whole) * fps
+    h, rem = divmod(whole, 3600)
+    m, s = divmod(rem, 60)
+    return f"{h:02d}:{m:02d}:{s:02d}:{int(ff):02d}.{int(round((ff - int(ff)) * 1000)) % 1000:03d}"
+
+
+def _live_link_name(name: str) -> str:
+    return name[0].upper() + name[1:]
+
+
+def write_blendshape_weights(path: str | os.PathLike[str], solve: BlendshapeSolve, *,
+                             overwrite: bool = False) -> ExportResult:
+    """Write weights as ``.csv`` (ARKit / Live Link Face layout; ARKit-named rigs only) or ``.json``.
+
+    Raises:
+        ExportError: another extension, a CSV for a rig that is not ARKit-named, or an existing
+            output without ``overwrite``.
+    """
+    dest = Path(path)
+    suffix = dest.suffix.lower()
+    w = np.asarray(solve.weights, dtype=np.float64)
+    if suffix == ".csv":
+        cols = [arkit_index(n) for n in solve.names]
+        missing = [n for n, c in zip(solve.names, cols) if c is None]
+        if missing:
+            raise ExportError(f"{dest}: the ARKit CSV layout needs ARKit-named shapes; not ARKit: "
+                              f"{', '.join(missing[:5])}{' ...' if len(missing) > 5 else ''} "
+                              "(write .json instead)")
+        full = np.zeros((w.shape[0], len(ARKIT_NAMES)))
+        full[:, cols] = w
+        buf = io.StringIO()
+        out = csv.writer(buf, lineterminator="\n")
+        out.writerow(["Timecode", "BlendShapeCount", *(_live_link_name(n) for n in ARKIT_NAMES)])
+        for i in range(full.shape[0]):
+            out.writerow([_timecode(i, solve.fps), len(ARKIT_NAMES), *(f"{x:.6f}" for x in full[i])])
+        data = buf.getvalue().encode("utf-8")
+    elif suffix == ".json":
+        doc = {"fps": solve.fps, "names": list(solve.names),
+               "times": (np.arange(w.shape[0]) / solve.fps).round(6).tolist(),
+               "weights": np.round(w, 6).tolist(),
+               "rms_error": solve.rms_error, "motion_rms": solve.motion_rms}
+        data = json.dumps(doc).encode("utf-8")
+    else:
+        raise ExportError(f"{dest}: blendshape weights are written as .csv (ARKit) or .json")
+    with atomic_file(dest, overwrite=overwrite) as tmp:
+        tmp.write_bytes(data)
+    return ExportResult(dest, suffix[1:], [dest], info={"shapes": len(solve.names),
+                                                        "frames": int(w.shape[0])})
+
+
+def read_blendshape_weights(path: str | os.PathLike[str], fps: float | None = None
+                            ) -> tuple[tuple[str, ...], np.ndarray, float]:
+    """Read weights written by :func:`write_blendshape_weights`: ``(names, (T, K) weights, fps)``.
+
+    A CSV does not store its fps: pass ``fps`` (default 30). CSV names come back in ARKit's
+    camel case (``eyeBlinkLeft``).
+
+    Raises:
+        ExportError: unreadable or not in one of the two layouts.
+    """
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ExportError(f"{p}: cannot read ({exc})") from exc
+    if p.suffix.lower() == ".json":
+        try:
+            doc = json.loads(text)
+            return tuple(doc["names"]), np.asarray(doc["weights"], np.float32), float(doc["fps"])
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ExportError(f"{p}: not a blendshape-weights JSON ({exc})") from exc
+    rows = list(csv.reader(io.StringIO(text)))
+    if not rows or rows[0][:2] != ["Timecode", "BlendShapeCount"]:
+        raise ExportError(f"{p}: not an ARKit / Live Link Face CSV (header {rows[:1]})")
+    names = tuple(n[0].lower() + n[1:] for n in rows[0][2:2 + len(ARKIT_NAMES)])
+    try:
+        w = np.asarray([[float(x) for x in r[2:2 + len(names)]] for r in rows[1:]], np.float32)
+    except ValueError as exc:
+        raise ExportError(f"{p}: non-numeric weight ({exc})") from exc
+    return names, w.reshape(-1, len(names)), float(fps or 30.0)
+
+
+def read_gltf_rig(path: str | os.PathLike[str]) -> BlendshapeRig:
+    """The first mesh of a glTF / GLB with morph targets, as a rig (mesh-local units, metres).
+
+    All primitives of the mesh are concatenated (their vertices in order). Names come from
+    ``mesh.extras.targetNames`` (Blender, most DCC exporters) or default to ``target_<i>``.
+
+    Raises:
+        ExportError: unreadable file, no mesh with morph targets, primitives with different
+            target counts.
+    """
+    from scantalk.export.gltf import open_gltf
+
+    p = Path(path)
+    gltf, acc = open_gltf(p)
+    mesh = next((m for m in gltf.meshes if any(pr.targets for pr in m.primitives)), None)
+    if mesh is None:
+        raise ExportError(f"{p}: no mesh with morph targets (shape keys) to solve for")
+    counts = {len(pr.targets or []) for pr in mesh.primitives}
+    if len(counts) != 1:
+        raise ExportError(f"{p}: mesh {mesh.name!r} has primitives with different morph-target counts")
+    k = counts.pop()
+    neutral, deltas, faces, offset = [], [], [], 0
+    for pr in mesh.primitives:
+        base = acc(pr.attributes.POSITION).astype(np.float64)
+        tg = [t["POSITION"] if isinstance(t, dict) else t.POSITION for t in pr.targets]
+        deltas.append(np.stack([acc(i).astype(np.float64) if i is not None else np.zeros_like(base)
+                                for i in tg]))
+        if pr.indices is not None and (pr.mode in (None, 4)):
+            faces.append(acc(pr.indices).reshape(-1, 3).astype(np.int64) + offset)
+        neutral.append(base)
+        offset += base.shape[0]
+    extras = mesh.extras if isinstance(mesh.extras, dict) else {}
+    names = extras.get("targetNames") or [f"target_{i}" for i in range(k)]
+    if len(names) != k:
+        raise ExportError(f"{p}: {len(names)} targetNames for {k} morph targets")
+    return BlendshapeRig(tuple(str(n) for n in names), np.concatenate(neutral),
+                         np.concatenate(deltas, axis=1), np.concatenate(faces) if faces else None,
+                         str(p))
+
+
+def write_gltf_rig(path: str | os.PathLike[str], rig: BlendshapeRig, *,
+                   overwrite: bool = False) -> ExportResult:
+    """Write a rig as a GLB / glTF: the neutral mesh with one named morph target per shape
+    (weights 0, no animation), readable by :func:`read_gltf_rig`, Blender and game engines."""
+    import base64
+
+    import pygltflib as g
+
+    dest = Path(path)
+    if dest.suffix.lower() not in (".glb", ".gltf"):
+        raise ExportError(f"{dest}: a glTF rig must end with .glb or .gltf")
+    blob = bytearray()
+    views: list[Any] = []
+    accessors: list[Any] = []
+
+    def add(arr: np.ndarray, ctype: int, atype: str, minmax: bool) -> int:
+        data = np.ascontiguousarray(arr).tobytes()
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data)))
+        blob.extend(data)
+        a = g.Accessor(bufferView=len(views) - 1, componentType=ctype, count=int(arr.shape[0]),
+                       type=atype)
+        if minmax:
+            a.min = arr.reshape(arr.shape[0], -1).min(0).astype(float).tolist()
+            a.max = arr.reshape(arr.shape[0], -1).max(0).astype(float).tolist()
+        accessors.append(a)
+        return len(accessors) - 1
+
+    f32 = lambda a: np.asarray(a, "<f4")  # noqa: E731
+    attrs = g.Attributes(POSITION=add(f32(rig.neutral), g.FLOAT, g.VEC3, True))
+    indices = None
+    if rig.faces is not None:
+        indices = add(np.asarray(rig.faces, "<u4").reshape(-1), g.UNSIGNED_INT, g.SCALAR, False)
+    targets = [g.Attributes(POSITION=add(f32(d), g.FLOAT, g.VEC3, True)) for d in rig.deltas]
+    prim = g.Primitive(attributes=attrs, indices=indices, targets=targets,
+                       mode=g.TRIANGLES if rig.faces is not None else g.POINTS)
+    mesh = g.Mesh(name="rig", primitives=[prim], weights=[0.0] * len(rig.names),
+                  extras={"targetNames": list(rig.names)})
+    gltf = g.GLTF2(asset=g.Asset(version="2.0", generator="scantalk"), scene=0,
+                   scenes=[g.Scene(nodes=[0])], nodes=[g.Node(name="rig", mesh=0)], meshes=[mesh],
+                   accessors=accessors, bufferViews=views)
+    data = bytes(blob)
+    with atomic_file(dest, overwrite=overwrite) as tmp:
+        if dest.suffix.lower() == ".glb":
+            gltf.buffers = [g.Buffer(byteLength=len(data))]
+            gltf.set_binary_blob(data)
+            gltf.save_binary(str(tmp))
+        else:
+            uri = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
+            gltf.buffers = [g.Buffer(byteLength=len(data), uri=uri)]
+            gltf.save_json(str(tmp))
+    return ExportResult(dest, dest.suffix[1:].lower(), [dest], info={"shapes": len(rig.names)})
