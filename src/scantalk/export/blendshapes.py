@@ -8,8 +8,9 @@ stored as deltas ``shape - neutral``. :func:`solve_blendshapes` finds weights ``
 
 where ``d_t`` are the animation's displacements from the neutral, ``B`` the (3V, K) delta
 matrix and ``s = trace(B^T B) / K`` makes the two weights independent of the rig's size. The
-data term is reduced to K rows per frame with a thin QR of ``B`` (exact), so the whole bounded
-least-squares problem is one sparse (T K) x (T K) system for :func:`scipy.optimize.lsq_linear`;
+data term is reduced to K x K per frame with a thin QR of ``B`` (exact), so the whole bounded
+problem is one sparse, block-tridiagonal (T K) x (T K) quadratic program, solved by an active-set
+projected Newton method (a few sparse solves; :func:`scipy.optimize.lsq_linear` as a fallback);
 no loop over frames.
 
 Outputs (:func:`write_blendshape_weights`):
@@ -176,27 +177,63 @@ def solve_blendshapes(
         b_mat, d_mat = b_mat * sw, d_mat * sw
     q, r = np.linalg.qr(b_mat)  # B = Q R: ||B w - d||^2 = ||R w - Q^T d||^2 + const
     rhs = (q.T @ d_mat).T  # (T, K)
-    scale = float(np.trace(r.T @ r)) / k or 1.0
-    blocks = [sp.kron(sp.identity(t, format="csr"), sp.csr_matrix(r))]
-    targets = [rhs.reshape(-1)]
+    gram = r.T @ r
+    scale = float(np.trace(gram)) / k or 1.0
+    # the normal equations H w = g of the whole sequence: H is block-tridiagonal (T blocks of K)
+    h = sp.kron(sp.identity(t), sp.csr_matrix(gram)) + ridge * scale * sp.identity(t * k)
     if smoothness > 0 and t > 1:
         diff = sp.diags([-np.ones(t - 1), np.ones(t - 1)], [0, 1], shape=(t - 1, t))
-        blocks.append(np.sqrt(smoothness * scale) * sp.kron(diff, sp.identity(k)))
-        targets.append(np.zeros((t - 1) * k))
-    if ridge > 0:
-        blocks.append(np.sqrt(ridge * scale) * sp.identity(t * k))
-        targets.append(np.zeros(t * k))
-    a = sp.vstack(blocks, format="csr")
-    res = lsq_linear(a, np.concatenate(targets), bounds=(0.0, 1.0), method="trf",
-                     lsmr_tol="auto", max_iter=200)
-    w = np.clip(res.x.reshape(t, k), 0.0, 1.0)
+        h = h + smoothness * scale * sp.kron(diff.T @ diff, sp.identity(k))
+    h = sp.csc_matrix(h)
+    g = (rhs @ r).reshape(-1)  # R^T (Q^T d_t) per frame
+    x, iterations, converged = _box_qp(h, g)
+    if not converged:  # fall back on the general bounded least-squares solver
+        a = sp.vstack([sp.kron(sp.identity(t), sp.csr_matrix(r))]
+                      + ([np.sqrt(smoothness * scale) * sp.kron(diff, sp.identity(k))]
+                         if smoothness > 0 and t > 1 else [])
+                      + ([np.sqrt(ridge * scale) * sp.identity(t * k)] if ridge > 0 else []), format="csr")
+        b_vec = np.concatenate([rhs.reshape(-1), np.zeros(a.shape[0] - t * k)])
+        res = lsq_linear(a, b_vec, bounds=(0.0, 1.0), method="trf", lsmr_tol="auto", max_iter=200)
+        x, iterations = res.x, iterations + int(res.nit)
+    w = np.clip(x.reshape(t, k), 0.0, 1.0)
     recon = rig.synthesize(w).astype(np.float64)
     err = recon - anim.vertices
     rms = float(np.sqrt(np.mean(np.sum(err * err, axis=2))))
     motion = float(np.sqrt(np.mean(np.sum(disp * disp, axis=2))))
-    info = {"status": int(res.status), "iterations": int(res.nit), "smoothness": smoothness,
+    info = {"active_set_converged": converged, "iterations": iterations, "smoothness": smoothness,
             "ridge": ridge, "shapes": k, "frames": t}
     return BlendshapeSolve(tuple(rig.names), w.astype(np.float32), float(anim.fps), rms, motion, info)
+
+
+def _box_qp(h: Any, g: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int, bool]:
+    """Minimise ``0.5 x^T H x - g^T x`` over ``0 <= x <= 1`` (H sparse SPD) by projected Newton
+    steps on the free variables (an active-set method): each step is one sparse solve.
+
+    Returns ``(x, iterations, converged)``; converged means the KKT conditions hold (1e-9 relative).
+    """
+    from scipy.sparse.linalg import spsolve
+
+    n = g.shape[0]
+    x = np.zeros(n)
+    tol = 1e-9 * max(float(np.abs(g).max()), 1e-300)
+    for it in range(1, max_iter + 1):
+        grad = h @ x - g
+        at_lo = (x <= 0.0) & (grad > 0.0)
+        at_hi = (x >= 1.0) & (grad < 0.0)
+        fixed = at_lo | at_hi
+        free = ~fixed
+        y = np.where(at_hi, 1.0, 0.0)
+        if free.any():
+            hf = h[free][:, free]
+            y[free] = spsolve(hf, g[free] - h[free][:, fixed] @ y[fixed]) if fixed.any() else spsolve(hf, g)
+        new = np.clip(y, 0.0, 1.0)
+        step = float(np.abs(new - x).max())
+        x = new
+        if step < 1e-10:
+            grad = h @ x - g
+            kkt = np.where(x <= 0.0, np.minimum(grad, 0.0), np.where(x >= 1.0, np.maximum(grad, 0.0), grad))
+            return x, it, bool(np.abs(kkt).max() <= tol)
+    return x, max_iter, False
 
 
 def region_error(reconstruction: np.ndarray, target: np.ndarray, neutral: np.ndarray,

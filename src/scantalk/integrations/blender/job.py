@@ -51,11 +51,14 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         scantalk.errors.ScanTalkError: bad input or a failed run (one-line message).
         Cancelled: when ``progress`` raises it.
     """
-    import scantalk
     from scantalk.errors import ConfigError
-    from scantalk.export._common import write_wav
-    from scantalk.export._common import AudioInput
+    from scantalk.export._common import AudioInput, write_wav
     from scantalk.geometry.mesh import Mesh
+
+    try:
+        from scantalk.pipeline import animate
+    except ImportError:  # scantalk before the pipeline module was named so
+        from scantalk.animate import animate
 
     apply_as = _str(request, "apply_as") or "SHAPE_KEYS"
     if apply_as not in APPLY_MODES:
@@ -72,8 +75,8 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
     rest = np.asarray(request["rest_local"], dtype=np.float64)
     mesh = Mesh(np.asarray(request["vertices"], dtype=np.float64),
                 np.asarray(request["faces"], dtype=np.int64), source=Path(name))
-    anim = scantalk.animate(mesh, audio_path, text=text, voice=_str(request, "voice") or None,
-                            fps=fps, up=UP, forward=FORWARD, progress=progress)
+    anim = animate(mesh, audio_path, text=text, voice=_str(request, "voice") or None,
+                    fps=fps, up=UP, forward=FORWARD, progress=progress)
     world = anim.vertices.astype(np.float64)
     local = world @ to_local[:3, :3].T + to_local[:3, 3]
     verts = (base[None] + (local - rest[None])).astype(np.float32)
