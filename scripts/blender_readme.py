@@ -52,7 +52,7 @@ def measure_arkit() -> dict:
     from scantalk.animate import animate
     from scantalk.data.synthetic.arkit import ArkitRig
     from scantalk.data.synthetic.speech import synthesize
-    from scantalk.export.blendshapes import BlendshapeRig, region_error, solve_blendshapes
+    from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes
     from scantalk.geometry.regions import lip_and_upper_regions
 
     ark = ArkitRig.load(SHARED / "data" / "meshes" / "arkit" / "blendshapes")
@@ -61,14 +61,25 @@ def measure_arkit() -> dict:
     anim = animate(ark.neutral, (utt.audio, utt.sample_rate), fps=FPS)
     verts = anim.vertices
     lip, _ = lip_and_upper_regions(ark.neutral)
+    mouth_w = mouth_vertex_weights(rig.neutral, rig.faces)
     t0 = time.perf_counter()
-    sol = solve_blendshapes(verts, rig, FPS)
+    sol = solve_blendshapes(verts, rig, FPS, vertex_weights=mouth_w)
     solve_s = time.perf_counter() - t0
+    uniform = solve_blendshapes(verts, rig, FPS)
+    k = len(rig.names)
     jaw_only = BlendshapeRig(("jawOpen",), rig.neutral, rig.deltas[[rig.names.index("jawOpen")]])
-    jaw_sol = solve_blendshapes(verts, jaw_only, FPS)
+    jaw_sol = solve_blendshapes(verts, jaw_only, FPS, vertex_weights=mouth_w)
     static = np.repeat(rig.neutral[None], verts.shape[0], 0)
+    # the floor: unbounded least squares on the lip region alone (negative weights allowed)
+    b = rig.deltas[:, lip].reshape(k, -1).T
+    x = (verts - rig.neutral[None])[:, lip].reshape(len(verts), -1).T
+    coef = np.linalg.lstsq(b, x, rcond=None)[0]
+    unbounded = rig.neutral[None].repeat(len(verts), 0).astype(np.float64)
+    unbounded[:, lip] += (b @ coef).T.reshape(len(verts), len(lip), 3)
     errors = {
-        "solve_52": region_error(rig.synthesize(sol.weights), verts, rig.neutral, lip),
+        "solve_mouth_weighted": region_error(rig.synthesize(sol.weights), verts, rig.neutral, lip),
+        "solve_uniform": region_error(rig.synthesize(uniform.weights), verts, rig.neutral, lip),
+        "unbounded_floor": region_error(unbounded, verts, rig.neutral, lip),
         "jaw_only": region_error(jaw_only.synthesize(jaw_sol.weights), verts, rig.neutral, lip),
         "static": region_error(static, verts, rig.neutral, lip),
     }
@@ -84,7 +95,7 @@ def measure_arkit() -> dict:
     return {"sentence": SENTENCE, "frames": int(verts.shape[0]), "fps": FPS, "vertices": int(verts.shape[1]),
             "lip_vertices": int(len(lip)), "shapes": len(rig.names), "solve_s": solve_s,
             "solver": sol.info, "mouth_region": errors, "target_relative": 0.10,
-            "met": errors["solve_52"]["relative"] <= 0.10, "classes": classes}
+            "met": errors["solve_mouth_weighted"]["relative"] <= 0.10, "classes": classes}
 
 
 def render_frame() -> dict:
@@ -169,7 +180,10 @@ def readme_section(r: dict) -> str:
     e = a["mouth_region"]
     rows = "\n".join(
         f"| {name} | {e[key]['rms_error'] * 1000:.3f} | {100 * e[key]['relative']:.1f} % |"
-        for name, key in (("52 ARKit shapes, solved", "solve_52"), ("jawOpen only (baseline)", "jaw_only"),
+        for name, key in ((f"{a['shapes']} ARKit shapes, mouth-weighted (the CLI's default)", "solve_mouth_weighted"),
+                          (f"{a['shapes']} ARKit shapes, uniform weights", "solve_uniform"),
+                          ("unbounded weights, lip region only (the span's floor)", "unbounded_floor"),
+                          ("jawOpen only (baseline)", "jaw_only"),
                           ("static neutral (baseline)", "static")))
     cls = "\n".join(
         f"| {label} | {c['frames']} | {c['jawOpen']:.3f} | {c['closure']:.3f} | {c['mouthPucker']:.3f} |"
@@ -224,10 +238,14 @@ scantalk animate rig.glb speech.wav -o weights.csv --solve-blendshapes   # .json
 `scantalk.export.blendshapes.solve_blendshapes` finds per-frame weights in [0, 1] (bounded least squares
 over all frames at once, with a temporal smoothness term) that reproduce the animation with the rig's
 shapes; ARKit-named rigs are written in the Live Link Face CSV layout (`Timecode`, `BlendShapeCount`, the 52
-ARKit names), others as JSON. Measured on the ARKit mesh and its 52 blendshapes (`../shared`): the default
+ARKit names), others as JSON. The mouth region (found on the rig's neutral) is fitted first (weight 1, the
+rest 0.1). Measured on the ARKit mesh and its blendshapes (`../shared`; {a['shapes']} of the 52, no tongueOut): the default
 model animates the neutral ({a['frames']} frames of espeak-ng speech), the weights are solved
 ({a['solve_s']:.1f} s) and re-synthesised; errors on the mouth region ({a['lip_vertices']} vertices), in mm and
-relative to the motion's RMS there ({e['static']['motion_rms'] * 1000:.3f} mm); target <= 10 %: **{met}**.
+relative to the motion's RMS there ({e['static']['motion_rms'] * 1000:.3f} mm); target <= 10 %: **{met}**
+({100 * e['solve_mouth_weighted']['relative']:.1f} %). Even unbounded weights leave
+{100 * e['unbounded_floor']['relative']:.1f} %: the model's lip motion on this mesh is only partly in the span of
+ARKit's shapes, and the rest would need negative weights, which a rig cannot play.
 
 | fit | RMS error mm | relative |
 |---|---:|---:|

@@ -157,9 +157,11 @@ def run(args: argparse.Namespace) -> int:
 
 def _write_rig_weights(args: argparse.Namespace, anim, rig) -> int:
     """--solve-blendshapes: solve the rig's weights for the animation and write them."""
-    from scantalk.export.blendshapes import solve_blendshapes, write_blendshape_weights
+    from scantalk.export.blendshapes import mouth_vertex_weights, solve_blendshapes, write_blendshape_weights
 
-    solve = solve_blendshapes(anim.vertices, rig, anim.fps)
+    # glTF rigs are y up, looking +z: the lip region can be found on the neutral as it is
+    solve = solve_blendshapes(anim.vertices, rig, anim.fps,
+                              vertex_weights=mouth_vertex_weights(rig.neutral, rig.faces))
     result = write_blendshape_weights(args.output, solve, overwrite=args.overwrite)
     summary = {"file": str(result.path), "format": result.format, "shapes": list(solve.names),
                "frames": int(solve.weights.shape[0]), "fps": solve.fps, "rms_error": solve.rms_error,

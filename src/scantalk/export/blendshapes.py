@@ -9,8 +9,8 @@ stored as deltas ``shape - neutral``. :func:`solve_blendshapes` finds weights ``
 where ``d_t`` are the animation's displacements from the neutral, ``B`` the (3V, K) delta
 matrix and ``s = trace(B^T B) / K`` makes the two weights independent of the rig's size. The
 data term is reduced to K x K per frame with a thin QR of ``B`` (exact), so the whole bounded
-problem is one sparse, block-tridiagonal (T K) x (T K) quadratic program, solved by an active-set
-projected Newton method (a few sparse solves; :func:`scipy.optimize.lsq_linear` as a fallback);
+problem is one sparse, block-tridiagonal (T K) x (T K) quadratic program, solved by Bertsekas'
+projected Newton method (a few sparse factorisations; :func:`scipy.optimize.lsq_linear` as a fallback);
 no loop over frames.
 
 Outputs (:func:`write_blendshape_weights`):
@@ -200,40 +200,71 @@ def solve_blendshapes(
     err = recon - anim.vertices
     rms = float(np.sqrt(np.mean(np.sum(err * err, axis=2))))
     motion = float(np.sqrt(np.mean(np.sum(disp * disp, axis=2))))
-    info = {"active_set_converged": converged, "iterations": iterations, "smoothness": smoothness,
+    info = {"projected_newton_converged": converged, "iterations": iterations, "smoothness": smoothness,
             "ridge": ridge, "shapes": k, "frames": t}
     return BlendshapeSolve(tuple(rig.names), w.astype(np.float32), float(anim.fps), rms, motion, info)
 
 
-def _box_qp(h: Any, g: np.ndarray, max_iter: int = 60) -> tuple[np.ndarray, int, bool]:
-    """Minimise ``0.5 x^T H x - g^T x`` over ``0 <= x <= 1`` (H sparse SPD) by projected Newton
-    steps on the free variables (an active-set method): each step is one sparse solve.
+def _box_qp(h: Any, g: np.ndarray, max_iter: int = 100) -> tuple[np.ndarray, int, bool]:
+    """Minimise ``f(x) = 0.5 x^T H x - g^T x`` over ``0 <= x <= 1`` (H sparse SPD).
 
-    Returns ``(x, iterations, converged)``; converged means the KKT conditions hold (1e-9 relative).
+    Bertsekas' projected Newton method (1982): Newton steps on the variables not held at a bound,
+    scaled gradient steps on the others, an Armijo search along the projection arc; each
+    iteration is one sparse factorisation. Returns ``(x, iterations, converged)``; converged
+    means the projected gradient vanished (1e-9 relative to ``g``).
     """
-    from scipy.sparse.linalg import spsolve
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import splu
 
-    n = g.shape[0]
-    x = np.zeros(n)
+    diag = np.maximum(h.diagonal(), 1e-300)
+    x = np.clip(g / diag, 0.0, 1.0)
+
+    def f(z: np.ndarray) -> float:
+        return float(0.5 * z @ (h @ z) - g @ z)
+
     tol = 1e-9 * max(float(np.abs(g).max()), 1e-300)
+    fx = f(x)
     for it in range(1, max_iter + 1):
         grad = h @ x - g
-        at_lo = (x <= 0.0) & (grad > 0.0)
-        at_hi = (x >= 1.0) & (grad < 0.0)
-        fixed = at_lo | at_hi
-        free = ~fixed
-        y = np.where(at_hi, 1.0, 0.0)
+        pg = x - np.clip(x - grad, 0.0, 1.0)  # projected gradient
+        if float(np.abs(pg).max()) <= tol:
+            return x, it, True
+        eps = min(1e-3, float(np.linalg.norm(pg)))
+        held = ((x <= eps) & (grad > 0)) | ((x >= 1.0 - eps) & (grad < 0))
+        free = ~held
+        d = -grad / diag
         if free.any():
-            hf = h[free][:, free]
-            y[free] = spsolve(hf, g[free] - h[free][:, fixed] @ y[fixed]) if fixed.any() else spsolve(hf, g)
-        new = np.clip(y, 0.0, 1.0)
-        step = float(np.abs(new - x).max())
-        x = new
-        if step < 1e-10:
-            grad = h @ x - g
-            kkt = np.where(x <= 0.0, np.minimum(grad, 0.0), np.where(x >= 1.0, np.maximum(grad, 0.0), grad))
-            return x, it, bool(np.abs(kkt).max() <= tol)
+            d[free] = splu(sp.csc_matrix(h[free][:, free])).solve(-grad[free])
+        alpha = 1.0
+        while True:
+            x_new = np.clip(x + alpha * d, 0.0, 1.0)
+            f_new = f(x_new)
+            decrease = float(grad[free] @ (x[free] - x_new[free]) + grad[held] @ (x[held] - x_new[held]))
+            if f_new <= fx - 1e-4 * decrease or alpha < 1e-10:
+                break
+            alpha *= 0.5
+        if alpha < 1e-10:
+            return x, it, False
+        x, fx = x_new, f_new
     return x, max_iter, False
+
+
+def mouth_vertex_weights(neutral: np.ndarray, faces: np.ndarray | None, *, outside: float = 0.1
+                         ) -> np.ndarray | None:
+    """Per-vertex solve weights: 1 on the lip region, ``outside`` elsewhere, or None (uniform) when
+    no lip region is found. ``neutral`` must be in the model frame (y up, face looking +z; glTF's
+    convention). Fitting the mouth first matters for lip sync: the rig's shapes rarely span a
+    model's motion everywhere (see the README's measured errors)."""
+    from scantalk.errors import MeshError
+    from scantalk.geometry.regions import lip_and_upper_regions
+
+    try:
+        lip, _ = lip_and_upper_regions(np.asarray(neutral, np.float64), faces)
+    except MeshError:
+        return None
+    w = np.full(np.asarray(neutral).shape[0], float(outside))
+    w[lip] = 1.0
+    return w
 
 
 def region_error(reconstruction: np.ndarray, target: np.ndarray, neutral: np.ndarray,

@@ -3,8 +3,8 @@ enabled, and run on a face object; vertices checked against `scantalk animate`'s
 
 The face object is the procedural head (`scantalk head`) in Blender's axes (z up, looking -y)
 under a non-trivial object transform (moved, rotated, scaled): its WORLD-space vertices equal
-the head file's vertices in Blender axes, so the add-on's result in world space must equal the
-CLI's npz in the same axes.
+those of ``head_blender.ply`` (the same head, z up), so the add-on's result in world space must
+equal ``scantalk animate head_blender.ply --up +z --forward -y``'s npz.
 
 Tolerances: MESH_CACHE (PC2, float32, through the object transform) 2e-5 m; SHAPE_KEYS the
 glTF writer's PCA bound (3e-4 x the bounding-box diagonal) + 2e-5 m.
@@ -35,17 +35,24 @@ def files(tmp_path_factory):
     """The head (PLY), a wav, the add-on zip and the CLI's reference npz for text and for wav."""
     import soundfile as sf
 
+    from scantalk.geometry.io import read_mesh, write_mesh
+    from scantalk.geometry.mesh import Mesh
+
     root = tmp_path_factory.mktemp("addon")
     head = root / "head.ply"
     assert cli_main(["head", str(head), "--resolution", "1200"]) == 0
+    y_up = read_mesh(head)
+    head_blender = root / "head_blender.ply"
+    write_mesh(head_blender, Mesh(y_up.vertices @ Y_UP_TO_Z_UP.T, y_up.faces))
     wav = root / "speech.wav"
     utt = synthesize("Who knew? Bob did.")
     sf.write(str(wav), utt.audio, utt.sample_rate)
     for name, src in (("text", ["--text", TEXT]), ("wav", [str(wav)])):
-        argv = ["animate", str(head), *src, "-o", str(root / f"ref_{name}.npz"), "--fps", str(FPS), "-q"]
+        argv = ["animate", str(head_blender), *src, "-o", str(root / f"ref_{name}.npz"), "--fps", str(FPS),
+                "--up=+z", "--forward=-y", "-q"]
         assert cli_main(argv) == 0
     zip_path = write_addon_zip(root / "scantalk_blender.zip")
-    return {"root": root, "head": head, "wav": wav, "zip": zip_path,
+    return {"root": root, "head": head, "head_blender": head_blender, "wav": wav, "zip": zip_path,
             "ref_text": read_npz(root / "ref_text.npz"), "ref_wav": read_npz(root / "ref_wav.npz")}
 
 
@@ -65,8 +72,8 @@ def _face_object(bpy, files, *, quads: bool = False):
 
     from scantalk.geometry.io import read_mesh
 
-    mesh = read_mesh(files["head"])
-    world = mesh.vertices @ Y_UP_TO_Z_UP.T
+    mesh = read_mesh(files["head_blender"])
+    world = mesh.vertices
     m = Matrix.LocRotScale(Vector((0.3, -0.2, 0.1)), Euler((0.0, 0.2, 0.5)), Vector((1.5, 1.5, 1.5)))
     inv = np.array(m.inverted(), dtype=np.float64)
     local = world @ inv[:3, :3].T + inv[:3, 3]
@@ -117,7 +124,7 @@ def test_text_as_shape_keys_matches_cli(addon, files):
     assert keys[0] == "Basis" and keys[1] == "scantalk_offset" and keys[2].startswith("scantalk_pca_")
     tol = 3e-4 * _diag(ref.vertices[0]) + 2e-5
     for f in (0, t // 2, t - 1):
-        err = np.linalg.norm(_world(obj, f + 1) - ref.vertices[f] @ Y_UP_TO_Z_UP.T, axis=1).max()
+        err = np.linalg.norm(_world(obj, f + 1) - ref.vertices[f], axis=1).max()
         assert err <= tol, f"frame {f}: {err:.3g} m > {tol:.3g} m"
     assert len(obj.data.vertices) == ref.vertices.shape[1]  # vertex order and count kept
 
@@ -132,7 +139,7 @@ def test_wav_as_mesh_cache_matches_cli(addon, files):
     _check_scene(bpy, t)
     assert obj.modifiers[0].type == "MESH_CACHE" and obj.data.shape_keys is None
     for f in (0, t // 2, t - 1):
-        np.testing.assert_allclose(_world(obj, f + 1), ref.vertices[f] @ Y_UP_TO_Z_UP.T, atol=2e-5)
+        np.testing.assert_allclose(_world(obj, f + 1), ref.vertices[f], atol=2e-5)
 
 
 def test_rig_keyframes_the_users_own_shape_keys(addon, files):
@@ -210,7 +217,8 @@ def test_refusals_leave_the_object_untouched(addon, files):
     with pytest.raises(RuntimeError, match="scantalk: .*no_such.wav"):
         bpy.ops.scantalk.animate(audio_path=str(files["root"] / "no_such.wav"))
     assert obj.data.shape_keys is None and len(obj.modifiers) == 0
-    assert bpy.context.scene.sequence_editor is None
+    se = bpy.context.scene.sequence_editor
+    assert se is None or len(se.strips) == 0
 
 
 def test_linked_library_object_is_refused(addon, files, tmp_path):
@@ -239,7 +247,7 @@ def test_subprocess_runner_in_the_users_install(addon, files):
     assert bpy.ops.scantalk.animate(audio_path=str(files["wav"]), fps=FPS,
                                     apply_as="MESH_CACHE") == {"FINISHED"}
     t = ref.vertices.shape[0]
-    np.testing.assert_allclose(_world(obj, t), ref.vertices[t - 1] @ Y_UP_TO_Z_UP.T, atol=2e-5)
+    np.testing.assert_allclose(_world(obj, t), ref.vertices[t - 1], atol=2e-5)
     prefs.python_path = str(files["root"] / "no_python")
     with pytest.raises(RuntimeError, match="scantalk is not installed"):
         bpy.ops.scantalk.animate(audio_path=str(files["wav"]))

@@ -157,7 +157,20 @@ def _new_key(obj: bpy.types.Object, name: str, co: np.ndarray) -> bpy.types.Shap
 
 def apply_result(context: bpy.types.Context, obj: bpy.types.Object, result: dict[str, Any],
                  apply_as: str) -> dict[str, Any]:
-    """Apply a finished job to ``obj`` and the scene; a summary for the report."""
+    """Apply a finished job to ``obj`` and the scene; a summary for the report.
+
+    On failure everything scantalk added is removed again (the user's data is never touched)
+    and the error is re-raised.
+    """
+    try:
+        return _apply(context, obj, result, apply_as)
+    except Exception:
+        _remove_ours(obj)
+        raise
+
+
+def _apply(context: bpy.types.Context, obj: bpy.types.Object, result: dict[str, Any],
+           apply_as: str) -> dict[str, Any]:
     scene = context.scene
     verts = np.asarray(result["vertices"])
     frames = int(verts.shape[0])
@@ -171,7 +184,7 @@ def apply_result(context: bpy.types.Context, obj: bpy.types.Object, result: dict
         path = str(np.asarray(result["pc2_file"]))
         mod.filepath = bpy.path.relpath(path) if relative else path
         mod.frame_start = 1.0  # scene frame 1 plays the first sample
-        mod.forward_axis, mod.up_axis = "POSITIVE_Y", "POSITIVE_Z"  # the cache is in local axes
+        mod.forward_axis, mod.up_axis = "POS_Y", "POS_Z"  # the cache is in local axes: no conversion
         obj.modifiers.move(len(obj.modifiers) - 1, 0)  # first: the user's modifiers act on it
         summary["pc2"] = path
     elif apply_as == "SHAPE_KEYS":

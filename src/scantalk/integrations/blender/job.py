@@ -101,11 +101,14 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         result.update(pca_base=pca.base, pca_targets=pca.targets, pca_weights=pca.weights)
         anim.report["pca"] = {"targets": int(pca.targets.shape[0]), "max_error": pca.max_error}
     else:
-        from scantalk.export.blendshapes import BlendshapeRig, solve_blendshapes
+        from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, solve_blendshapes
+        from scantalk.geometry.align import estimate_alignment
 
         names = tuple(str(n) for n in np.asarray(request["rig_names"]).tolist())
         rig = BlendshapeRig(names, base, np.asarray(request["rig_deltas"], np.float64), source=name)
-        solve = solve_blendshapes(verts, rig, anim.fps)
+        model_frame = estimate_alignment(mesh.vertices, mesh.faces, up=UP, forward=FORWARD)
+        weights = mouth_vertex_weights(model_frame.alignment.to_model(mesh.vertices), mesh.faces)
+        solve = solve_blendshapes(verts, rig, anim.fps, vertex_weights=weights)
         result["rig_weights"] = solve.weights
         anim.report["rig"] = {"shapes": len(names), "rms_error": solve.rms_error,
                               "relative_error": solve.relative_error}

@@ -1,0 +1,46 @@
+"""The blendshape solve on the real ARKit mesh and its 52 blendshapes (../shared).
+
+The default model animates the ARKit neutral from espeak-ng speech; the 51 shapes present (no
+tongueOut) are solved and re-synthesised. Measured (scripts/blender_readme.py, README "In
+Blender"): the bounded weights reproduce the mouth region to about 15 % of the motion's RMS with
+mouth-weighted fitting (27 % uniform), against 100 % for the static neutral: the issue's 10 %
+target is NOT met, because even unbounded weights leave 7 % (the model's motion is only partly
+in the span of ARKit's shapes, and largely needs negative weights there). This test guards the
+measured level and the phone-class behaviour.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tests.export.test_blendshapes import frame_visemes, viseme_means
+
+pytestmark = [pytest.mark.shared, pytest.mark.slow]
+
+
+def test_arkit_solve_follows_speech(shared_file):
+    from scantalk.animate import animate
+    from scantalk.data.synthetic.arkit import ArkitRig
+    from scantalk.data.synthetic.speech import espeak_available, synthesize
+    from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes
+    from scantalk.geometry.regions import lip_and_upper_regions
+
+    if not espeak_available():
+        pytest.skip("needs espeak-ng")
+    ark = ArkitRig.load(shared_file("data/meshes/arkit/blendshapes"))
+    rig = BlendshapeRig(ark.names, ark.neutral.vertices, ark.deltas, ark.neutral.faces, "arkit")
+    assert rig.is_arkit and len(rig.names) >= 51
+    utt = synthesize("Put the big map back on the table, please. Who knew you would go too?")
+    verts = animate(ark.neutral, (utt.audio, utt.sample_rate), fps=30.0).vertices
+    sol = solve_blendshapes(verts, rig, 30.0, vertex_weights=mouth_vertex_weights(rig.neutral, rig.faces))
+    assert sol.info["projected_newton_converged"]
+    lip, _ = lip_and_upper_regions(ark.neutral)
+    err = region_error(rig.synthesize(sol.weights), verts, rig.neutral, lip)
+    static = region_error(np.repeat(rig.neutral[None], len(verts), 0), verts, rig.neutral, lip)
+    assert err["relative"] <= 0.20 and static["relative"] == pytest.approx(1.0)
+    m = viseme_means(sol.weights, rig.names,
+                     frame_visemes([(p.symbol, p.start, p.end) for p in utt.phones], len(verts), 30.0))
+    assert m["open"]["jawOpen"] > 1.5 * max(m["bilabial"]["jawOpen"], m["rounded"]["jawOpen"])
+    assert m["bilabial"]["closure"] > m["open"]["closure"]
+    assert m["rounded"]["mouthPucker"] >= m["open"]["mouthPucker"]
