@@ -30,6 +30,8 @@ COMMANDS: dict[str, str] = {
     "head": "scantalk.cli.head",
     "stream": "scantalk.cli.stream",
     "blender-addon": "scantalk.cli.blender_addon",
+    "serve": "scantalk.cli.serve",
+    "view": "scantalk.cli.view",
 }
 #: sub-command name -> the one-line help ``scantalk --help`` shows (the same text as each module's
 #: ``add_parser(help=...)``; a test keeps the two equal).
@@ -44,6 +46,8 @@ SUMMARIES: dict[str, str] = {
     "head": "write a procedural face mesh (to try scantalk without a mesh of your own)",
     "stream": "animate a face from live speech (a file in real time, raw PCM on stdin, or a microphone)",
     "blender-addon": "write the Blender add-on (an installable .zip)",
+    "serve": "run the HTTP API and the web studio",
+    "view": "play a saved animation (.npz or .glb) in the browser",
 }
 
 
