@@ -29,6 +29,7 @@ COMMANDS: dict[str, str] = {
     "synth": "scantalk.cli.synth",
     "head": "scantalk.cli.head",
     "stream": "scantalk.cli.stream",
+    "blender-addon": "scantalk.cli.blender_addon",
     "serve": "scantalk.cli.serve",
     "view": "scantalk.cli.view",
 }
@@ -44,6 +45,7 @@ SUMMARIES: dict[str, str] = {
     "synth": "write a procedural speech-synchronised face dataset (generic layout) with exact ground truth",
     "head": "write a procedural face mesh (to try scantalk without a mesh of your own)",
     "stream": "animate a face from live speech (a file in real time, raw PCM on stdin, or a microphone)",
+    "blender-addon": "write the Blender add-on (an installable .zip)",
     "serve": "run the HTTP API and the web studio",
     "view": "play a saved animation (.npz or .glb) in the browser",
 }

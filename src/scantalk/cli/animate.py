@@ -48,6 +48,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
     v.add_argument("--size", type=int, nargs="+", default=None, metavar="PX",
                    help="video view size: one value (square) or WIDTH HEIGHT (default 512)")
+    p.add_argument("--solve-blendshapes", action="store_true",
+                   help="MESH is a rig (.glb/.gltf with named morph targets): animate its neutral and write "
+                        "per-frame shape weights to -o (.csv in the ARKit / Live Link Face layout for "
+                        "ARKit-named shapes, .json otherwise)")
     p.add_argument("--json", action="store_true", help="print a JSON summary on stdout")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar")
     return p
@@ -61,7 +65,10 @@ def add_alignment_arguments(p: argparse.ArgumentParser) -> None:
     g.add_argument("--up", default=None, help="the mesh's up axis, e.g. +z (default +y)")
     g.add_argument("--forward", default=None, help="the axis the face looks along, e.g. -y (default +z)")
     g.add_argument("--transform", type=Path, default=None, help="text or .npy file with a 4x4 mesh-to-model matrix")
-    g.add_argument("--auto-orient", action="store_true", help="rotate open face masks whose normals do not face +z")
+    g.add_argument("--landmarks", type=Path, default=None,
+                   help="text or .npy file: 68 (iBUG) or 51 (FLAME) landmarks as vertex ids or x y z rows")
+    g.add_argument("--auto-orient", action=argparse.BooleanOptionalAction, default=True,
+                   help="fit the pose from the geometry (default); --no-auto-orient keeps the axes as given")
     g.add_argument("--no-repair", action="store_true", help="skip scan repair (not recommended for scans)")
     g.add_argument("--max-vertices", type=int, default=250_000, help="refuse larger meshes (default 250000)")
 
@@ -71,6 +78,7 @@ def alignment_options(args: argparse.Namespace) -> dict:
     return dict(
         scale=args.scale, units=args.units, up=args.up, forward=args.forward,
         transform=_read_transform(args.transform) if args.transform else None, auto_orient=args.auto_orient,
+        landmarks=_read_landmarks(args.landmarks) if args.landmarks else None,
         repair=not args.no_repair, max_vertices=args.max_vertices,
     )
 
@@ -84,6 +92,19 @@ def _read_transform(path: Path) -> np.ndarray:
     if m.size != 16:
         raise ConfigError(f"{path}: a transform needs 16 numbers (4x4), found {m.size}")
     return m.reshape(4, 4)
+
+
+def _read_landmarks(path: Path) -> np.ndarray:
+    try:
+        lm = np.load(path, allow_pickle=False) if path.suffix == ".npy" else np.loadtxt(path, delimiter=None)
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"{path}: cannot read landmarks ({exc})") from None
+    lm = np.asarray(lm, dtype=np.float64)
+    if lm.ndim == 2 and lm.shape[1] == 1:
+        lm = lm[:, 0]
+    if not (lm.ndim == 1 or (lm.ndim == 2 and lm.shape[1] == 3)) or len(lm) not in (51, 68):
+        raise ConfigError(f"{path}: landmarks must be 68 or 51 vertex ids or x y z rows, got shape {lm.shape}")
+    return lm.astype(np.int64) if lm.ndim == 1 else lm
 
 
 def _check_output(path: Path, overwrite: bool) -> None:
@@ -159,9 +180,19 @@ def run(args: argparse.Namespace) -> int:
             bar.n = done
             bar.refresh()
 
+    rig = None
+    mesh_input = args.mesh
+    if args.solve_blendshapes:
+        from scantalk.export.blendshapes import read_gltf_rig
+        from scantalk.geometry.mesh import Mesh
+
+        if args.output.suffix.lower() not in (".csv", ".json"):
+            raise ExportError(f"{args.output}: --solve-blendshapes writes .csv (ARKit) or .json weights")
+        rig = read_gltf_rig(args.mesh)
+        mesh_input = Mesh(rig.neutral, rig.faces, source=args.mesh)
     try:
         anim = animate(
-            args.mesh,
+            mesh_input,
             args.audio,
             text=args.text,
             voice=args.voice,
@@ -177,6 +208,8 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if bar is not None:
             bar.close()
+    if rig is not None:
+        return _write_rig_weights(args, anim, rig)
     options = _save_options(args)
     result = anim.save(args.output, format=args.format, overwrite=args.overwrite, **options)
     out = result.path
@@ -193,4 +226,23 @@ def run(args: argparse.Namespace) -> int:
             f"wrote {out}: {anim.num_frames} frames at {anim.fps:g} fps, {anim.vertices.shape[1]} vertices "
             f"({anim.duration_s:.1f} s of speech in {t['total_s']:.1f} s)"
         )
+    return 0
+
+
+def _write_rig_weights(args: argparse.Namespace, anim, rig) -> int:
+    """--solve-blendshapes: solve the rig's weights for the animation and write them."""
+    from scantalk.export.blendshapes import mouth_vertex_weights, solve_blendshapes, write_blendshape_weights
+
+    # glTF rigs are y up, looking +z: the lip region can be found on the neutral as it is
+    solve = solve_blendshapes(anim.vertices, rig, anim.fps,
+                              vertex_weights=mouth_vertex_weights(rig.neutral, rig.faces))
+    result = write_blendshape_weights(args.output, solve, overwrite=args.overwrite)
+    summary = {"file": str(result.path), "format": result.format, "shapes": list(solve.names),
+               "frames": int(solve.weights.shape[0]), "fps": solve.fps, "rms_error": solve.rms_error,
+               "motion_rms": solve.motion_rms, "relative_error": solve.relative_error}
+    if args.json:
+        print(json.dumps({**summary, **anim.report}, indent=2, default=str))
+    else:
+        print(f"wrote {result.path}: {len(solve.names)} shape weights x {solve.weights.shape[0]} frames at "
+              f"{solve.fps:g} fps (re-synthesis error {100 * solve.relative_error:.1f} % of the motion's RMS)")
     return 0

@@ -1,11 +1,12 @@
 """glTF 2.0 (``.gltf`` with an embedded base64 buffer, or binary ``.glb``) with morph-target animation.
 
-A per-frame vertex cache is stored compactly as a PCA basis: the base mesh is the mean shape,
-each of the K morph targets is one principal displacement field (``POSITION`` deltas), and the
+A per-frame vertex cache is stored compactly as a PCA basis: the base mesh is the mean shape
+(offset so that weights are non-negative), each of the K morph targets is one principal displacement field (``POSITION`` deltas), and the
 animation drives the K mesh weights per frame (``LINEAR`` sampler, times ``t / fps`` seconds).
 K is the smallest number of components whose reconstruction error (max over frames and
 vertices of the Euclidean vertex error, after float32 storage) is within ``max_error``, capped
-at ``max_targets``. Targets are scaled so every weight lies in [-1, 1]; the mesh's default
+at ``max_targets``. Targets are scaled and the base offset so every weight lies in [0, 1] (the
+range Blender's importer keeps without clamping shape-key sliders); the mesh's default
 weights are frame 0's, so viewers that ignore animations show the first frame.
 
 glTF 2.0 core has no audio: the audio file is **referenced** (a relative URI) in the root
@@ -18,7 +19,9 @@ import base64
 import logging
 import os
 from dataclasses import dataclass
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -47,9 +50,10 @@ class PCABasis:
     """A PCA compression of a vertex animation.
 
     Attributes:
-        base: (V, 3) float32 mean shape.
-        targets: (K, V, 3) float32 displacement fields (scaled so |weights| <= 1).
-        weights: (T, K) float32 per-frame weights.
+        base: (V, 3) float32 shape where every weight is 0 (the mean shape moved by each
+            component's lowest weight).
+        targets: (K, V, 3) float32 displacement fields (scaled so every weight lies in [0, 1]).
+        weights: (T, K) float32 per-frame weights in [0, 1].
         max_error: max over frames/vertices of |reconstruction - input| (input units).
         rms_error: root-mean-square vertex error (input units).
     """
@@ -146,11 +150,15 @@ def pca_basis(vertices: np.ndarray, *, max_error: float, max_targets: int = 64) 
                 lo = mid + 1
     k = hi
     w = coords[:, :k].astype(np.float64)
-    scale = np.abs(w).max(axis=0) if k else np.zeros(0)
-    scale[scale == 0] = 1.0
-    targets = (axes[:k] * scale[:, None]).astype(np.float32)
-    weights = (w / scale).astype(np.float32)
-    base32 = base.astype(np.float32)
+    # Map each component's weight range [lo, hi] onto [0, 1] (the offset moves into the base):
+    # Blender's glTF importer sets shape-key sliders from the default weights only and clamps
+    # animated values to [slider_min, 1], so negative weights would be cut off there.
+    lo_w = w.min(axis=0) if k else np.zeros(0)
+    span = (w.max(axis=0) - lo_w) if k else np.zeros(0)
+    span[span == 0] = 1.0
+    targets = (axes[:k] * span[:, None]).astype(np.float32)
+    weights = ((w - lo_w) / span).astype(np.float32)
+    base32 = (base + lo_w @ axes[:k].astype(np.float64)).astype(np.float32)
     # error of what is stored (float32 base, targets, weights), in frame chunks to bound memory
     emax, sq = 0.0, 0.0
     for lo_t in range(0, t, 64):
@@ -320,17 +328,12 @@ _COMPONENT_DTYPES = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u
 _TYPE_WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4}
 
 
-def read_gltf_animation(path: str | os.PathLike[str]
-                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
-    """Read the morph-target animation of the first mesh of a glTF / GLB file.
-
-    Returns:
-        (vertices (T, V, 3) float32 at the key times of the first ``weights`` channel (or the
-        rest pose, T = 1), faces (F, 3) int64 or None, times (T,) float32 seconds).
+def open_gltf(path: str | os.PathLike[str]) -> tuple[Any, Callable[[int], np.ndarray]]:
+    """Load a glTF / GLB file: ``(gltf, accessor)`` where ``accessor(i)`` returns accessor ``i``
+    as an array ((N,) for scalars, (N, width) otherwise, in the stored dtype).
 
     Raises:
-        ExportError: unreadable file or an unsupported layout (sparse accessors, external
-            buffers).
+        ExportError: no such file, unreadable, no mesh or buffer.
     """
     import pygltflib as g
 
@@ -351,21 +354,48 @@ def read_gltf_animation(path: str | os.PathLike[str]
     else:
         blob = (p.parent / uri).read_bytes()
 
+    def view_rows(view_index: int, offset: int, count: int, dt: np.dtype, width: int) -> np.ndarray:
+        view = gltf.bufferViews[view_index]
+        start = (view.byteOffset or 0) + (offset or 0)
+        stride = view.byteStride or dt.itemsize * width
+        raw = np.frombuffer(blob, np.uint8, count=stride * (count - 1) + dt.itemsize * width,
+                            offset=start)
+        rows = np.lib.stride_tricks.as_strided(raw, (count, dt.itemsize * width), (stride, 1))
+        return np.ascontiguousarray(rows).view(dt).reshape(count, width)
+
     def acc(i: int) -> np.ndarray:
         a = gltf.accessors[i]
-        if a.sparse is not None or a.bufferView is None:
-            raise ExportError(f"{p}: sparse accessors are not supported")
-        view = gltf.bufferViews[a.bufferView]
         dt = np.dtype(_COMPONENT_DTYPES[a.componentType])
         width = _TYPE_WIDTH[a.type]
-        start = (view.byteOffset or 0) + (a.byteOffset or 0)
-        stride = view.byteStride or dt.itemsize * width
-        raw = np.frombuffer(blob, np.uint8, count=stride * (a.count - 1) + dt.itemsize * width,
-                            offset=start)
-        rows = np.lib.stride_tricks.as_strided(raw, (a.count, dt.itemsize * width), (stride, 1))
-        out = np.ascontiguousarray(rows).view(dt).reshape(a.count, width)
+        if a.bufferView is None:
+            out = np.zeros((a.count, width), dt)
+        else:
+            out = view_rows(a.bufferView, a.byteOffset, a.count, dt, width)
+        if a.sparse is not None:  # e.g. Blender's exporter writes sparse morph targets
+            sp_ = a.sparse
+            idx = view_rows(sp_.indices.bufferView, sp_.indices.byteOffset, sp_.count,
+                            np.dtype(_COMPONENT_DTYPES[sp_.indices.componentType]), 1)[:, 0]
+            vals = view_rows(sp_.values.bufferView, sp_.values.byteOffset, sp_.count, dt, width)
+            out = out.copy()
+            out[idx.astype(np.int64)] = vals
         return out if width > 1 else out[:, 0]
 
+    return gltf, acc
+
+
+def read_gltf_animation(path: str | os.PathLike[str]
+                        ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """Read the morph-target animation of the first mesh of a glTF / GLB file.
+
+    Returns:
+        (vertices (T, V, 3) float32 at the key times of the first ``weights`` channel (or the
+        rest pose, T = 1), faces (F, 3) int64 or None, times (T,) float32 seconds).
+
+    Raises:
+        ExportError: unreadable file, no mesh or buffer.
+    """
+    p = Path(path)
+    gltf, acc = open_gltf(p)
     prim = gltf.meshes[0].primitives[0]
     base = acc(prim.attributes.POSITION).astype(np.float64)
     faces = acc(prim.indices).reshape(-1, 3).astype(np.int64) if prim.indices is not None else None
