@@ -64,11 +64,9 @@ def model_predictor(checkpoint: str | Path, device: str = "cpu") -> Predictor:
     The model sees the sequence's neutral mesh (metres, VOCA frame) and 16 kHz audio and predicts at the
     sequence's fps; the prediction is ``template + displacement``.
     """
-    try:
-        from scantalk.animate import predict_displacements
-        from scantalk.nn.checkpoint import load_model
-    except ImportError as exc:  # pragma: no cover - depends on the installed layers
-        raise DataError(f"--model needs scantalk.nn.checkpoint and scantalk.animate ({exc})") from exc
+    from scantalk.nn.checkpoint import load_model
+    from scantalk.nn.inference import predict_displacements
+
     model = load_model(checkpoint)
     try:
         model = model.to(device).eval()
@@ -92,7 +90,7 @@ def resolve_masks(
     upper_mask: str | Path | None,
 ) -> Any:
     """Regions of one topology: the given files, else the dataset's published files in its folder, else derived."""
-    from scantalk.geometry.regions import find_dataset_masks, load_regions
+    from scantalk.data.masks import find_dataset_masks, load_regions
 
     if lip_mask is None or upper_mask is None:
         root = getattr(dataset, "root", None)
