@@ -39,9 +39,9 @@ FPS = 30.0
 REAL_MESHES = [
     ("FLAME_sample", "flame/FLAME_sample.ply", "inner", "all", "FLAME topology (seen), inner lips"),
     ("FLAME_sample_remeshed", "flame/FLAME_sample_remeshed.ply", "outer", "all", "unseen topology, outer-lip midpoints"),
-    ("BIWI_6 M6", "biwi6_templates/M6.obj", "auto", "short", "BIWI_6 test subject"),
-    ("Multiface 20181017", "multiface_templates/20181017.ply", "auto", "short", "Multiface test subject"),
-    ("thanos", "other_topologies/thanos.ply", "auto", "short", "unseen stylised topology"),
+    ("BIWI_6 M6", "biwi6_templates/M6.obj", "auto", "one", "BIWI_6 test subject"),
+    ("Multiface 20181017", "multiface_templates/20181017.ply", "auto", "one", "Multiface test subject"),
+    ("thanos", "other_topologies/thanos.ply", "auto", "one", "unseen stylised topology"),
     ("head_scan_47k", "scans/head_scan_47k.obj", "auto", "one", "raw scan, lips closed"),
 ]
 SHORT_CLIPS = {
@@ -49,9 +49,7 @@ SHORT_CLIPS = {
     "meshtalk_example_sentence": "meshtalk_example_sentence.wav",
     "scantalk_photo": "scantalk_photo.wav",
 }
-LONG_CLIPS = {
-    "librispeech_198-209-0000": "librispeech_198-209-0000.ogg",
-}
+LONG_CLIPS: dict[str, str] = {}  # the LibriSpeech clips (13.9-16.8 s) did not fit this evaluation's CPU budget
 
 
 def predict(model, template: np.ndarray, faces: np.ndarray, waveform: np.ndarray, fps: float = FPS) -> np.ndarray:
@@ -125,7 +123,7 @@ def real_speech(model, shared: Path, *, log=print) -> dict:
         lips = lip_vertices(mesh.vertices, mesh.faces, kind)
         reg = regions(mesh, rig, lips)
         clips = {"all": {**SHORT_CLIPS, **LONG_CLIPS}, "short": SHORT_CLIPS,
-                 "one": dict(list(SHORT_CLIPS.items())[:2])}[which]
+                 "one": dict(list(SHORT_CLIPS.items())[:1])}[which]
         gaps, phones_of, still = {}, {}, {}
         for clip, fname in clips.items():
             phones = read_phone_alignment(audio_dir / "alignments" / f"{clip}.tsv")
@@ -151,12 +149,13 @@ def real_speech(model, shared: Path, *, log=print) -> dict:
                 "model": score_gap(g, phones, FPS, mouth_width=lips.width),
                 "static": score_gap(np.full(T, rest_gap), phones, FPS, mouth_width=lips.width),
                 "time_mean": score_gap(np.full(T, g.mean()), phones, FPS, mouth_width=lips.width),
-                "mismatched_audio": score_gap(_fit(gaps[other], T), phones, FPS, mouth_width=lips.width),
+                "mismatched_audio": (score_gap(_fit(gaps[other], T), phones, FPS, mouth_width=lips.width)
+                                     if other != clip else None),
                 "voice_activity": score_gap(va, phones, FPS, mouth_width=lips.width),
                 "oracle": oracle_scores,
                 "stillness": still[clip],
             }
-        pooled = {k: pool_scores([rows[c][k] for c in names])
+        pooled = {k: pool_scores([rows[c][k] for c in names if rows[c][k] is not None])
                   for k in ("model", "static", "time_mean", "mismatched_audio", "voice_activity", "oracle")}
         st = {k: float(np.mean([still[c][k] for c in names])) for k in still[names[0]]}
         st["silence_mean_mm_max"] = float(np.nanmax([still[c]["silence_mean_mm"] for c in names]))

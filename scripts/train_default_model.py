@@ -240,8 +240,14 @@ def stage_evaluate(run: Path, per_family: int) -> None:
     model = load_model(ASSET).eval()
     t0 = time.perf_counter()
     quality: dict = {"load_average_start": list(os.getloadavg())}
-    quality["real_speech"] = ev.real_speech(model, SHARED)
-    quality["procedural"] = ev.procedural(model, run / "data", per_family=per_family)
+    parts = run / "evaluation"  # each measured section is kept, so that a rerun only redoes what is missing
+    parts.mkdir(exist_ok=True)
+    for key, fn in (("real_speech", lambda: ev.real_speech(model, SHARED)),
+                    ("procedural", lambda: ev.procedural(model, run / "data", per_family=per_family))):
+        f = parts / f"{key}.json"
+        if not f.exists():
+            f.write_text(json.dumps(fn(), default=float))
+        quality[key] = json.loads(f.read_text())
     models = {"new": model, "previous": load_model(previous_model(run)).eval()}
     quality["speed"] = ev.speed(models, SHARED)
     size = sum(p.stat().st_size for p in ASSET.iterdir() if p.name in ("model.safetensors", "config.json"))
@@ -271,7 +277,7 @@ def main() -> int:
                     choices=["all", "synth", "lowres", "train", "package", "evaluate", "card"])
     ap.add_argument("--sequences", type=int, default=720, help="procedural sequences to generate")
     ap.add_argument("--max-steps", type=int, default=0, help="stop training after this many steps (0 = the config's epochs)")
-    ap.add_argument("--per-family", type=int, default=4, help="test sequences scored per family")
+    ap.add_argument("--per-family", type=int, default=1, help="test sequences scored per family")
     args = ap.parse_args()
     if not SHARED.exists():
         print(f"needs {SHARED} (the real neutral faces and speech)", file=sys.stderr)

@@ -26,7 +26,7 @@ def test_default_model_is_small_and_documented():
     assert doc["audio_weights"] == "pretrained"  # Whisper comes from the installed package
     assert (path / "model.safetensors").stat().st_size < 5_000_000
     card = (path / "README.md").read_text()
-    assert "Measured quality" in card and "LVE" in card
+    assert "Targets (issue 9)" in card and "LVE" in card and (path / "quality.json").is_file()
 
 
 @pytest.mark.slow

@@ -255,7 +255,8 @@ def pool_scores(clips: Sequence[dict[str, float]], open_vowel_gaps: Sequence[np.
     (or the median over ``open_vowel_gaps``, metres above rest, when given)."""
     nan = float("nan")
     if not clips:
-        return {k: nan for k in ("opening_mm", "opening_rel", "closure", "closure_chance", "r_speech", "r_speech_chance")}
+        return {**{k: nan for k in ("opening_mm", "opening_rel", "closure", "closure_chance", "r_speech", "r_speech_chance")},
+                "bilabials": 0.0, "speech_frames": 0.0, "clips": 0.0}
     bil = np.array([c["bilabials"] for c in clips])
     sp = np.array([c["speech_frames"] for c in clips])
     ov = np.array([c["open_vowel_frames"] for c in clips])

@@ -1,0 +1,80 @@
+"""The default model's card and README block are generated from the committed quality.json, and
+state every target of issue 9 as met or missed by the numbers."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from pathlib import Path
+
+import pytest
+
+from scantalk.assets import default_model_path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _card_module():
+    spec = importlib.util.spec_from_file_location("default_model_card", ROOT / "scripts" / "default_model_card.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@pytest.fixture(scope="module")
+def quality() -> dict:
+    path = default_model_path() / "quality.json"
+    assert path.is_file(), "quality.json must be committed beside the default model"
+    assert path.stat().st_size < 200_000
+    return json.loads(path.read_text())
+
+
+def test_card_and_readme_are_generated_from_quality_json(quality):
+    card = _card_module()
+    cfg = json.loads((default_model_path() / "config.json").read_text())
+    assert (default_model_path() / "README.md").read_text() == card.card_markdown(quality, cfg)
+    readme = (ROOT / "README.md").read_text()
+    block = readme[readme.index(card.README_START): readme.index(card.README_END) + len(card.README_END)]
+    assert block == card.readme_section(quality, cfg)
+    assert (default_model_path() / "training_curve.png").stat().st_size < 200_000
+
+
+def test_every_target_is_stated_met_or_missed_by_the_numbers(quality):
+    card = _card_module()
+    text = (default_model_path() / "README.md").read_text()
+    rs = quality["real_speech"]
+    # recompute a few verdicts independently of the card module
+    p = rs["FLAME_sample"]["pooled"]["model"]
+    expected = {
+        "FLAME_sample: open-vowel opening": p["opening_mm"] >= 3.0,
+        "FLAME_sample: p/b/m closure": p["closure"] >= 0.8 and p["closure"] - p["closure_chance"] >= 0.2,
+        "FLAME_sample: r_speech": p["r_speech"] >= 0.45 and p["r_speech"] - p["r_speech_chance"] >= 0.3,
+        "FLAME_sample_remeshed: open-vowel opening": rs["FLAME_sample_remeshed"]["pooled"]["model"]["opening_mm"] >= 2.5,
+        "checkpoint size": quality["model"]["checkpoint_mb"] <= 5.0,
+    }
+    fams = {**quality["procedural"]["test_seen_topology"], **quality["procedural"]["test_unseen_topology"]}
+    expected["procedural: MVE below the static face"] = all(r["model"]["mve_mm"] < r["static"]["mve_mm"] for r in fams.values())
+    expected["procedural: LVE / best audio-independent baseline"] = all(
+        r["model"]["lve_mm2"] <= 0.5 * min(r[b]["lve_mm2"] for b in ("static", "time_mean", "mismatched_audio"))
+        for r in fams.values())
+    expected["stillness: mean displacement in silence"] = all(
+        r["stillness"]["silence_mean_mm_max"] < 0.2 for r in rs.values())
+    rows = [line for line in text.splitlines() if line.startswith("| ") and ("**met**" in line or "**missed**" in line)]
+    names = [t["name"] for t in card.targets(quality)]
+    assert len(rows) == len(names) >= 12
+    for prefix, met in expected.items():
+        row = next(r for r in rows if r.startswith(f"| {prefix}"))
+        assert ("**met**" in row) == met, row
+    n_met = sum(t["met"] for t in card.targets(quality))
+    assert f"{n_met} of the {len(names)} targets are met." in text
+    for t in card.targets(quality):
+        if not t["met"]:
+            assert t["gap"] and t["gap"] in text  # a missed target says by how much
+
+
+def test_quality_numbers_are_finite_where_they_are_reported(quality):
+    for mesh, r in quality["real_speech"].items():
+        for k, p in r["pooled"].items():
+            assert p["clips"] == 0 or math.isfinite(p["r_speech"]), (mesh, k)
+    assert quality["training"]["steps"] > 0 and quality["speed"]["load_average"]
