@@ -161,10 +161,11 @@ def _reading(q: dict) -> str:
         parts.append("Missed: " + "; ".join(f"{t['name']} ({t['value']}, needs {t['need']}: {t['gap']})" for t in missed) + ".")
         parts.append(
             f"Why: the model had {tr['steps']} optimiser steps ({_f(tr['epochs'], 1)} epochs of {tr['train_sequences']} "
-            f"sequences, {_f(tr['wall_hours'])} h on a shared 2-core CPU at nice 15; the paper trains 200 epochs). "
-            "Each new training sentence costs a full 30 s Whisper encoder pass before its features are cached, which "
-            "bounded the number of sentences; the validation LVE was still falling at the last validation "
-            f"({_f(tr['val_lve_first_mm2'])} -> {_f(tr['val_lve_best_mm2'])} mm^2, see the curve), so more steps are the first lever.")
+            f"sequences, {_f(tr['wall_hours'])} h on a shared {q['machine']['cpu_count']}-core CPU at low priority, far "
+            "fewer than the paper's) on top of the previous default model. Each new training sentence costs a full "
+            "Whisper window before its features are cached, which bounded the number of sentences; the validation LVE "
+            f"was still falling at the last validation ({_f(tr['val_lve_first_mm2'])} -> {_f(tr['val_lve_best_mm2'])} "
+            "mm^2, see the curve), so more steps are the first lever.")
     return " ".join(parts)
 
 
@@ -193,7 +194,7 @@ def card_markdown(q: dict, config: dict) -> str:
         f"(the BiLSTM sees the whole sequence); loss = MSE + {lw['lip']:g} x lip MSE + {lw['velocity']:g} x velocity + "
         f"{lw['lip_gap']:g} x lip gap (gap MSE and its spread over time, against regression to the mean) + "
         f"{lw['still']:g} x stillness (displacement where the truth is still). {tr['steps']} steps "
-        f"({_f(tr['epochs'], 1)} epochs), {_f(tr['wall_hours'])} h on a shared 2-core CPU; selected step "
+        f"({_f(tr['epochs'], 1)} epochs), {_f(tr['wall_hours'])} h on a shared {q['machine']['cpu_count']}-core CPU; selected step "
         f"{tr['best_step']} (validation LVE {_f(tr['val_lve_best_mm2'])} mm^2).",
         "", "![training curve: top, training loss per step (log scale, mean of 20); bottom, validation LVE per epoch]"
         "(training_curve.png)", "",
@@ -202,7 +203,8 @@ def card_markdown(q: dict, config: dict) -> str:
         "Real recordings with forced phone alignments (evaluation only). opening: median lip gap above rest on open vowels; "
         "closure: share of p/b/m whose minimum gap is within max(1 mm, 25 % of the opening) of rest; r_speech: Pearson r of "
         "the gap with the phones' opening profile over speech frames only; chance: the same output circularly shifted "
-        "by 0.5 s .. T-0.5 s. Inner lips: the mouth-opening loop; outer: lip bulges above and below the lip line.", "",
+        "by 0.5 s .. T-0.5 s. Inner lips: the mouth-opening loop; outer: lip bulges above and below the lip line. "
+        "The LibriSpeech clips (aligned in ../shared) were not scored in this run: they did not fit its CPU budget.", "",
         *_lipsync_table(q), "",
         "## Held-out procedural sequences", "",
         "Test voices, sentences and identities, seen and unseen topologies (mm / mm^2; LVE over the lip region; baselines: "
@@ -229,7 +231,7 @@ def _speed_sentence(q: dict) -> str:
     s = (f"Prediction on FLAME_sample ({_f(sp['audio_s'], 1)} s of speech): {_f(sp['new']['seconds'])} s with this model")
     if "previous" in sp:
         s += f", {_f(sp['previous']['seconds'])} s with the previous default model, same process"
-    return s + f" (load average {_f(sp['load_average'][0])} on 2 cores)."
+    return s + f" (load average {_f(sp['load_average'][0])} on {q['machine']['cpu_count']} cores)."
 
 
 def readme_section(q: dict, config: dict) -> str:
@@ -245,7 +247,7 @@ def readme_section(q: dict, config: dict) -> str:
     return "\n".join([
         README_START,
         f"Measured by `scripts/train_default_model.py` ({tr['steps']} training steps, {_f(tr['wall_hours'])} h on a shared "
-        f"2-core CPU); the full card with every baseline: [model card](src/scantalk/assets/default_model/README.md). "
+        f"{q['machine']['cpu_count']}-core CPU); the full card with every baseline: [model card](src/scantalk/assets/default_model/README.md). "
         f"Lip sync on real speech with forced phone alignments (score and, in brackets, the same output shifted in time):",
         "", *rows, "",
         f"Targets of issue 9: {sum(t['met'] for t in ts)} of {len(ts)} met.", "", *_targets_table(q), "",

@@ -239,7 +239,7 @@ def stage_evaluate(run: Path, per_family: int) -> None:
 
     model = load_model(ASSET).eval()
     t0 = time.perf_counter()
-    quality: dict = {"load_average_start": list(os.getloadavg())}
+    quality: dict = {"load_average_start": list(os.getloadavg()), "machine": {"cpu_count": os.cpu_count()}}
     parts = run / "evaluation"  # each measured section is kept, so that a rerun only redoes what is missing
     parts.mkdir(exist_ok=True)
     for key, fn in (("real_speech", lambda: ev.real_speech(model, SHARED)),
