@@ -185,7 +185,7 @@ def card_markdown(q: dict, config: dict) -> str:
         "are not in this folder (`\"audio_weights\": \"pretrained\"`), `load_model` rebuilds them from the installed package.",
         f"- **Data**: `scantalk synth` procedural talking faces (espeak-ng voices and variants with random rate, pitch and "
         f"range; coarticulated articulation; a jaw/lip rig) on the real neutral faces of VOCAset/FLAME, BIWI_6 and Multiface "
-        f"(published subject splits) plus procedural heads. Training: {tr['train_sequences']} sentences on faces decimated "
+        f"(published subject splits) plus procedural heads. Training: {tr['train_sequences']} sequences on faces decimated "
         f"to {tr['train_vertices_min']}-{tr['train_vertices_max']} vertices (ground truth transferred exactly), "
         f"{_pct(tr['augmented_share'])} of them with degraded audio (noise, gain, 8 kHz band-limit, reverberation); "
         f"validation: {tr['val_sequences']} full-resolution sequences of the validation split, which selected the "

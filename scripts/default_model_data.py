@@ -90,7 +90,7 @@ def _write_wav(path: Path, audio: np.ndarray) -> None:
 
 
 def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 16, seed: int = 0,
-                 per_epoch: int = 1, max_train: int = 0) -> dict:
+                 per_epoch: int = 1, max_train: int = 0, train_list: list[str] | None = None) -> dict:
     """Write the decimated, augmented training dataset (see the module docstring); returns its summary.
 
     ``copies`` versions of each training sequence are written (copy 0 keeps the clean audio when
@@ -98,7 +98,8 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
     turn (sequence i gets copies i, i+1, ... mod ``copies``), so that an epoch sees every sentence
     once at the same cost while half the sentences come with degraded audio. ``max_train > 0`` keeps
     that many source sequences, evenly spaced (the frozen Whisper features of a new sequence cost a
-    full 30 s encoder pass, several seconds on a busy CPU: fewer sentences, more epochs)."""
+    full 30 s encoder pass, several seconds on a busy CPU: fewer sentences, more epochs). ``train_list``
+    (names ``<source>-d<copy>``) fixes the training split instead, as the shipped model's was."""
     import soundfile
 
     desc = json.loads((src / "dataset.json").read_text())
@@ -107,7 +108,12 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
     decimated: dict[tuple[str, int], tuple[str, object]] = {}
     train_names: list[str] = []
     sources = list(desc["splits"]["train"])
-    if max_train and len(sources) > max_train:
+    if train_list is not None:
+        chosen: dict[str, set[int]] = {}
+        for n in train_list:
+            chosen.setdefault(n.rsplit("-d", 1)[0], set()).add(int(n.rsplit("-d", 1)[1]))
+        sources = [n for n in sources if n in chosen]
+    elif max_train and len(sources) > max_train:
         sources = [sources[i] for i in np.round(np.linspace(0, len(sources) - 1, max_train)).astype(int)]
     for index, name in enumerate(sources):
         meta = json.loads((src / "sequences" / name / "meta.json").read_text())
@@ -117,7 +123,7 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
         for c in range(copies):
             out_name = f"{name}-d{c}"
             out = dst / "sequences" / out_name
-            if (c - index) % copies < per_epoch:
+            if (c in chosen[name]) if train_list is not None else ((c - index) % copies < per_epoch):
                 train_names.append(out_name)
             if (out / "meta.json").exists():
                 continue

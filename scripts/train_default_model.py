@@ -39,7 +39,6 @@ sys.path.insert(0, str(ROOT / "scripts"))
 SHARED = Path(os.environ.get("SCANTALK_SHARED", ROOT.parent / "shared"))
 ASSET = ROOT / "src" / "scantalk" / "assets" / "default_model"
 CONFIG = ROOT / "configs" / "default_model.toml"
-TRAIN_SENTENCES = 120
 VAL_SEQUENCES = 16
 
 
@@ -56,7 +55,8 @@ def stage_synth(run: Path, sequences: int) -> None:
 def stage_lowres(run: Path) -> None:
     from default_model_data import build_lowres
 
-    s = build_lowres(run / "data", run / "lowres", copies=2, val_sequences=VAL_SEQUENCES, max_train=TRAIN_SENTENCES)
+    split = json.loads((ROOT / "configs" / "default_model_train_split.json").read_text())["train"]
+    s = build_lowres(run / "data", run / "lowres", copies=2, val_sequences=VAL_SEQUENCES, train_list=split)
     print(f"lowres: {len(s['splits']['train'])} training, {len(s['splits']['val'])} validation sequences")
 
 
