@@ -1,6 +1,7 @@
 """Measure the blendshape solve, render a frame in Blender, and write the README's "In Blender" section.
 
     python scripts/blender_readme.py            # needs bpy (the `blender` extra), espeak-ng, ../shared
+    python scripts/blender_readme.py --render-only | --readme-only
 
 1. ARKit solve (``../shared/data/meshes/arkit/blendshapes``: Neutral + 52 ARKit shapes): the
    default model animates the neutral from espeak-ng speech; the 52 weights are solved per frame
@@ -137,11 +138,11 @@ def render_frame() -> dict:
     centre = 0.5 * (lo + hi)
     cam = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
     cam.data.lens = 50
-    cam.location = (centre[0] + 0.12, centre[1] - 0.62, centre[2] + 0.02)
-    cam.rotation_euler = (np.pi / 2, 0.0, np.arctan2(0.12, 0.62))
+    cam.location = (centre[0] + 0.1, centre[1] - 0.5, centre[2] - 0.01)
+    cam.rotation_euler = (np.pi / 2, 0.0, np.arctan2(0.1, 0.5))
     scene.collection.objects.link(cam)
     scene.camera = cam
-    for name, loc, energy in (("key", (0.4, -0.6, 0.5), 60.0), ("fill", (-0.5, -0.4, 0.1), 20.0)):
+    for name, loc, energy in (("key", (0.4, -0.6, 0.5), 12.0), ("fill", (-0.5, -0.4, 0.1), 4.0)):
         light = bpy.data.objects.new(name, bpy.data.lights.new(name, "AREA"))
         light.data.energy, light.data.size = energy, 0.5
         light.location = tuple(centre + np.array(loc))
@@ -276,9 +277,12 @@ def update_readme(section: str) -> None:
 
 
 def main() -> int:
-    only_readme = "--readme-only" in sys.argv
-    if only_readme:
+    if "--readme-only" in sys.argv:
         results = json.loads(RESULTS.read_text())
+    elif "--render-only" in sys.argv:  # keep the measured ARKit numbers, render again
+        results = json.loads(RESULTS.read_text())
+        results["render"] = render_frame()
+        RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     else:
         results = {"arkit": measure_arkit(), "render": render_frame(), "load_average": list(os.getloadavg())}
         RESULTS.write_text(json.dumps(results, indent=2) + "\n")
