@@ -1,0 +1,301 @@
+"""The end-to-end inference pipeline shared by ``scantalk animate`` and the Python API.
+
+mesh file -> read -> repair (index map kept) -> align into the model frame (metres, y up,
++z front) -> operators (cached) -> model (geometry descriptor once; audio in overlapping
+windows) -> displacements back to the user's frame, units and ORIGINAL vertex order.
+
+Vertices that repair removed (unreferenced vertices, debris) follow the displacement of
+the nearest kept vertex; merged duplicates follow their representative. The output has
+exactly the input's vertex count and order.
+"""
+
+from __future__ import annotations
+
+import copy
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scantalk.animation import Animation
+from scantalk.constants import SAMPLE_RATE
+from scantalk.cost import estimate_cost
+from scantalk.errors import ConfigError, MeshError
+from scantalk.nn.inference import model_operators, predict_displacements
+from scantalk.runtime import apply_threads
+
+log = logging.getLogger(__name__)
+
+#: The default guard against meshes that would take very long on a CPU.
+DEFAULT_MAX_VERTICES = 250_000
+
+
+def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.ndarray, str | None]:
+    from scantalk.data.audio import load_audio, load_audio_array
+
+    if text is not None:
+        if audio is not None:
+            raise ConfigError("give either an audio file or --text, not both")
+        from scantalk.data.synthetic.speech import Voice, synthesize
+
+        speech = synthesize(text, Voice(voice or "en-us"), sample_rate=SAMPLE_RATE)
+        return load_audio_array(speech.audio, speech.sample_rate), None
+    if audio is None:
+        raise ConfigError("no audio: give an audio file or text to synthesise")
+    if isinstance(audio, (str, Path)):
+        return load_audio(audio, SAMPLE_RATE), str(Path(audio).resolve())
+    if isinstance(audio, tuple) and len(audio) == 2:
+        return load_audio_array(np.asarray(audio[0]), int(audio[1])), None
+    return load_audio_array(np.asarray(audio), SAMPLE_RATE), None
+
+
+def _landmark_points(mesh: Any, landmarks: np.ndarray | None) -> np.ndarray | None:
+    """Landmarks as (K, 3) points in the user's frame (vertex ids refer to the input mesh's order)."""
+    if landmarks is None:
+        return None
+    lm = np.asarray(landmarks)
+    if lm.ndim == 1:
+        if not np.all(np.mod(lm, 1) == 0) or lm.min() < 0 or lm.max() >= mesh.num_vertices:
+            raise MeshError(f"{mesh.name}: landmark vertex ids must be integers in 0..{mesh.num_vertices - 1}")
+        return mesh.vertices[lm.astype(np.int64)]
+    return lm
+
+
+def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, alignment: Any,
+                 warnings: list[str]) -> dict[str, Any]:
+    """Nose, mouth and the face's centre and radius in the user's frame (the video frames it)."""
+    from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
+
+    likeness = face_likeness(model_vertices)
+    if not likeness["looks_like_face"]:
+        warnings.append(
+            f"{name}: does not look like a face in the model frame (no nose found: prominence "
+            f"{likeness['nose_prominence_m'] * 1000:.1f} mm): check --up/--forward/--units or pass --landmarks / "
+            "--transform; the animation will be meaningless on a mesh that is not a face"
+        )
+    nose = nose_tip(model_vertices)
+    out: dict[str, Any] = {**likeness, "nose_tip_model": nose.tolist()}
+    try:
+        mouth = locate_mouth(model_vertices, faces, name=name)
+    except MeshError as exc:
+        out["mouth"] = None
+        warnings.append(f"no mouth opening found ({exc}): the lips will move but cannot part")
+        centre = nose + np.array([0.0, -0.01, -0.03])
+    else:
+        out["mouth"] = {"method": mouth.method, "has_opening": mouth.has_opening,
+                        "centre_model": mouth.centre.tolist(), "half_width_m": mouth.half_width}
+        if not mouth.has_opening:
+            warnings.append(f"{name}: no mouth opening found (lips found by {mouth.method}): the lips will move "
+                            "but cannot part")
+        centre = 0.5 * (nose + mouth.centre) + np.array([0.0, 0.01, -0.03])
+    out["mouth_opening"] = bool(out["mouth"] and out["mouth"]["has_opening"])
+    # the face: a sphere of 13 cm around the point between nose and mouth, in the user's frame
+    out["focus"] = {"centre": alignment.to_user(centre).tolist(), "radius": 0.13 / alignment.scale}
+    return out
+
+
+@dataclass
+class PreparedFace:
+    """A mesh made ready for the model: repaired, aligned into the model frame, checked.
+
+    Attributes:
+        user_mesh: the mesh as given (its frame, units and vertex order are the output's).
+        work: the mesh the model sees (after repair), in the user's frame.
+        template: (V_work, 3) float64 vertices of ``work`` in the model frame (metres).
+        align: the alignment estimate (``align.alignment`` maps displacements back).
+        fixed: the repair result (its ``lift`` maps per-work-vertex values to the input's vertices),
+            or None without repair.
+        report: what was found and done (input, repair, alignment, face_check, mouth, warnings).
+    """
+
+    user_mesh: Any
+    work: Any
+    template: np.ndarray
+    align: Any
+    fixed: Any
+    report: dict[str, Any]
+    #: the model's surface operators of ``template`` (filled on first use, reused by batch and stream)
+    operators: Any = None
+
+    def model_operators(self, model: Any) -> Any:
+        """The operators ``model`` needs for ``template`` (computed or read from the cache once)."""
+        if self.operators is None:
+            self.operators = model_operators(model, self.template, self.work.faces)
+        return self.operators
+
+    def to_user(self, disp: np.ndarray) -> np.ndarray:
+        """(T, V_work, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame."""
+        disp_user = self.align.alignment.displacement_to_user(disp).astype(np.float32)
+        if self.fixed is not None:
+            disp_user = self.fixed.lift(disp_user)
+        vertices = self.user_mesh.vertices.astype(np.float32)[None] + disp_user
+        if not np.isfinite(vertices).all():
+            raise MeshError(f"{self.user_mesh.name}: the model produced non-finite vertices; please report this")
+        return vertices
+
+
+def prepare_face(
+    mesh: Any,
+    *,
+    duration_s: float = 0.0,
+    fps: float = 30.0,
+    scale: float | None = None,
+    units: str | None = None,
+    up: str | None = None,
+    forward: str | None = None,
+    transform: np.ndarray | None = None,
+    auto_orient: bool = True,
+    landmarks: np.ndarray | None = None,
+    repair: bool = True,
+    max_vertices: int = DEFAULT_MAX_VERTICES,
+) -> PreparedFace:
+    """Read (a path) or take (a Mesh) a face mesh, repair it and put it into the model frame.
+
+    ``duration_s`` and ``fps`` only size the time/memory estimate of the ``max_vertices`` refusal.
+    The other arguments are :func:`animate`'s; ``landmarks`` are (68,) or (51,) vertex ids of
+    the input mesh or (K, 3) points in its frame.
+    """
+    from scantalk.geometry.align import estimate_alignment
+    from scantalk.geometry.io import read_mesh
+    from scantalk.geometry.mesh import Mesh
+    from scantalk.geometry.repair import repair_mesh
+
+    user_mesh = mesh if isinstance(mesh, Mesh) else read_mesh(mesh)
+    if user_mesh.is_point_cloud:
+        raise MeshError(
+            f"{user_mesh.name}: is a point cloud (no faces); scantalk animates surfaces. "
+            "Reconstruct a surface first (e.g. screened Poisson in MeshLab or Open3D)."
+        )
+    report: dict[str, Any] = {"input": {"mesh": user_mesh.name, "vertices": user_mesh.num_vertices,
+                                        "faces": user_mesh.num_faces}}
+    if repair:
+        fixed = repair_mesh(user_mesh)
+        work = fixed.mesh
+        report["repair"] = fixed.report
+    else:
+        fixed = None
+        work = user_mesh
+    if work.num_vertices > max_vertices:
+        est = estimate_cost(work.num_vertices, int(duration_s * fps))
+        raise MeshError(
+            f"{user_mesh.name}: {work.num_vertices} vertices is above --max-vertices {max_vertices}; "
+            f"this run would take about {est['seconds']:.0f} s and {est['memory_mb'] / 1024:.1f} GB with "
+            f"{est['threads']} thread(s) at the current load ({est['load']:.1f}). Decimate the mesh, or raise "
+            "--max-vertices if you have the time and memory."
+        )
+    align = estimate_alignment(
+        work.vertices, work.faces, scale=scale, units=units, up=up, forward=forward,
+        matrix=transform, auto_orient=auto_orient, landmarks=_landmark_points(user_mesh, landmarks),
+    )
+    report["alignment"] = align.to_dict()
+    template = align.alignment.to_model(work.vertices)
+    warnings = report.setdefault("warnings", [])
+    warnings.extend(align.warnings)
+    report["face"] = _face_report(user_mesh.name, template, work.faces, align.alignment, warnings)
+    report["face_check"] = {k: report["face"][k] for k in ("nose_prominence_m", "looks_like_face")}
+    report["mouth_opening"] = report["face"]["mouth_opening"]
+    for w in warnings:
+        log.warning(w)
+    return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report)
+
+
+def resolve_model(model: Any, device: str = "cpu") -> Any:
+    """A loaded model (None = the embedded default, a path = a checkpoint) on ``device``, in eval mode."""
+    from scantalk.nn.checkpoint import load_model
+
+    if model is None:
+        from scantalk.assets import default_model_path
+
+        model = load_model(default_model_path())
+    elif isinstance(model, (str, Path)):
+        model = load_model(model)
+    return model.to(device).eval()
+
+
+def animate(
+    mesh: Any,
+    audio: Any = None,
+    *,
+    text: str | None = None,
+    voice: str | None = None,
+    model: Any = None,
+    fps: float = 30.0,
+    device: str = "cpu",
+    scale: float | None = None,
+    units: str | None = None,
+    up: str | None = None,
+    forward: str | None = None,
+    transform: np.ndarray | None = None,
+    auto_orient: bool = True,
+    landmarks: np.ndarray | None = None,
+    repair: bool = True,
+    max_vertices: int = DEFAULT_MAX_VERTICES,
+    window_s: float = 20.0,
+    overlap_s: float = 1.0,
+    progress: Callable[[int, int], None] | None = None,
+    threads: int | None = None,
+) -> Animation:
+    """Animate a face mesh from speech.
+
+    Args:
+        mesh: a path (OBJ, PLY, OFF, STL), a :class:`~scantalk.geometry.mesh.Mesh`, or a
+            :class:`PreparedFace` (then the alignment arguments are not used and its operators are reused).
+        audio: an audio file path, a (N,) waveform at 16 kHz, or ``(waveform, sample_rate)``.
+        text: text to synthesise with espeak-ng instead of ``audio``.
+        voice: espeak-ng voice for ``text`` (default ``en-us``).
+        model: a loaded model, a checkpoint path (our directory or a published ``.pth.tar``),
+            or None for the embedded default model.
+        fps: output frame rate.
+        device: torch device for the network.
+        scale, units, up, forward, transform, auto_orient, landmarks: how to put the mesh into the model
+            frame (see :func:`scantalk.geometry.align.estimate_alignment`).
+        repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
+        max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
+        window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
+        progress: called as ``progress(done, total)`` after each window.
+        threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
+            (the usable cores minus the current load, so that shared cores are never oversubscribed).
+
+    Returns:
+        an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
+        vertex order.
+    """
+    t_start = time.perf_counter()
+    if fps <= 0 or not np.isfinite(fps):
+        raise ConfigError(f"fps must be a positive number, got {fps}")
+    plan = apply_threads(threads)
+    waveform, audio_path = _load_waveform(audio, text, voice)
+    duration = waveform.shape[0] / SAMPLE_RATE
+    face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
+        mesh, duration_s=duration, fps=fps, scale=scale, units=units, up=up, forward=forward,
+        transform=transform, auto_orient=auto_orient, landmarks=landmarks, repair=repair,
+        max_vertices=max_vertices,
+    )
+    report = copy.deepcopy(face.report)
+    report["runtime"] = plan.to_dict()
+    report["audio"] = {"path": audio_path, "text": text, "duration_s": duration}
+    if float(np.abs(waveform).max(initial=0.0)) < 1e-4:
+        report["warnings"].append("silent audio: the face will stay (almost) neutral")
+        log.warning(report["warnings"][-1])
+    model = resolve_model(model, device)
+    t_ops = time.perf_counter()
+    operators = face.model_operators(model)
+    t_ops = time.perf_counter() - t_ops
+    disp, timings = predict_displacements(
+        model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
+        window_s=window_s, overlap_s=overlap_s, progress=progress,
+    )
+    timings["operators_s"] = t_ops
+    vertices = face.to_user(disp)
+    timings["total_s"] = time.perf_counter() - t_start
+    report["timings"] = timings
+    report["output"] = {"frames": int(vertices.shape[0]), "fps": fps, "vertices": int(vertices.shape[1])}
+    # The one check of the result (finite, faces in range); exporters do not scan it again.
+    return Animation.checked(
+        vertices, face.user_mesh.faces, fps, audio=waveform, audio_path=audio_path, sample_rate=SAMPLE_RATE,
+        report=report, name=f"{face.user_mesh.name} (animated)", error=MeshError,
+    )
