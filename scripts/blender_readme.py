@@ -50,7 +50,7 @@ def frame_visemes(phones: list[tuple[str, float, float]], num_frames: int, fps: 
 
 
 def measure_arkit() -> dict:
-    from scantalk.animate import animate
+    from scantalk.pipeline import animate
     from scantalk.data.synthetic.arkit import ArkitRig
     from scantalk.data.synthetic.speech import synthesize
     from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes

@@ -11,6 +11,7 @@ import csv
 import numpy as np
 import pytest
 
+from scantalk.animation import Animation
 from scantalk.data.synthetic.arkit import ArkitRig
 from scantalk.data.synthetic.articulation import num_frames_for_duration, phones_to_tracks, segments_from_phones
 from scantalk.data.synthetic.head import procedural_head
@@ -166,7 +167,7 @@ def test_bad_input(tmp_path, procedural_case):
         BlendshapeRig((), rig.neutral, np.zeros((0, *rig.neutral.shape)))
     from scantalk.export.gltf import write_gltf
 
-    plain = write_gltf(tmp_path / "plain.glb", verts[:1], rig.faces, FPS).path  # no targets
+    plain = write_gltf(tmp_path / "plain.glb", Animation.checked(verts[:1], rig.faces, FPS)).path  # no targets
     with pytest.raises(ExportError, match="no mesh with morph targets"):
         read_gltf_rig(plain)
 

@@ -39,7 +39,8 @@ from typing import Any
 import numpy as np
 
 from scantalk.errors import ExportError
-from scantalk.export._common import ExportResult, atomic_file, validate_animation
+from scantalk.animation import Animation
+from scantalk.export._common import ExportResult, atomic_file
 
 #: the 52 ARKit blendshape names, in Apple's documented order
 ARKIT_NAMES: tuple[str, ...] = (
@@ -161,7 +162,7 @@ def solve_blendshapes(
     import scipy.sparse as sp
     from scipy.optimize import lsq_linear
 
-    anim = validate_animation(vertices, None, fps, path=rig.source)
+    anim = Animation.checked(vertices, None, fps, name=rig.source)
     t, v = anim.num_frames, anim.num_vertices
     k = len(rig.names)
     if v != rig.neutral.shape[0]:

@@ -51,14 +51,11 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         scantalk.errors.ScanTalkError: bad input or a failed run (one-line message).
         Cancelled: when ``progress`` raises it.
     """
+    from scantalk.animation import Animation
     from scantalk.errors import ConfigError
-    from scantalk.export._common import AudioInput, write_wav
+    from scantalk.export._common import write_wav
     from scantalk.geometry.mesh import Mesh
-
-    try:
-        from scantalk.pipeline import animate
-    except ImportError:  # scantalk before the pipeline module was named so
-        from scantalk.animate import animate
+    from scantalk.pipeline import animate
 
     apply_as = _str(request, "apply_as") or "SHAPE_KEYS"
     if apply_as not in APPLY_MODES:
@@ -86,13 +83,13 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         result["audio_file"] = str(Path(audio_path).resolve())
     else:
         wav = out_dir / f"{name}_speech.wav"
-        write_wav(wav, AudioInput(None, anim.audio, anim.sample_rate))
+        write_wav(wav, anim)
         result["audio_file"] = str(wav)
     if apply_as == "MESH_CACHE":
         from scantalk.export.pointcache import write_pc2
 
         pc2 = out_dir / f"{name}.pc2"
-        write_pc2(pc2, verts, None, anim.fps, overwrite=True)
+        write_pc2(pc2, Animation.checked(verts, None, anim.fps, name=pc2), overwrite=True)
         result["pc2_file"] = str(pc2)
     elif apply_as == "SHAPE_KEYS":
         from scantalk.export.gltf import default_max_error, pca_basis
