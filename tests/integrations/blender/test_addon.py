@@ -66,13 +66,14 @@ def addon(bpy, files):
     bpy.ops.preferences.addon_disable(module=ADDON_MODULE)
 
 
-def _face_object(bpy, files, *, quads: bool = False):
-    """The head in Blender axes under a moved / rotated / scaled object transform; active."""
+def _face_object(bpy, files, *, quads: bool = False, path=None):
+    """The head (or the mesh file ``path``, already in Blender axes) under a moved / rotated /
+    scaled object transform; active."""
     from mathutils import Euler, Matrix, Vector
 
     from scantalk.geometry.io import read_mesh
 
-    mesh = read_mesh(files["head_blender"])
+    mesh = read_mesh(path or files["head_blender"])
     world = mesh.vertices
     m = Matrix.LocRotScale(Vector((0.3, -0.2, 0.1)), Euler((0.0, 0.2, 0.5)), Vector((1.5, 1.5, 1.5)))
     inv = np.array(m.inverted(), dtype=np.float64)
@@ -213,6 +214,8 @@ def test_refusals_leave_the_object_untouched(addon, files):
     bpy.ops.object.mode_set(mode="OBJECT")
     with pytest.raises(RuntimeError, match="no shape keys"):
         bpy.ops.scantalk.animate(text=TEXT, apply_as="RIG")
+    with pytest.raises(RuntimeError, match="not saved"):
+        bpy.ops.scantalk.animate(audio_path="//speech.wav")
     # a failing run (missing audio file): reported in Blender, the object untouched
     with pytest.raises(RuntimeError, match="scantalk: .*no_such.wav"):
         bpy.ops.scantalk.animate(audio_path=str(files["root"] / "no_such.wav"))
@@ -251,3 +254,33 @@ def test_subprocess_runner_in_the_users_install(addon, files):
     prefs.python_path = str(files["root"] / "no_python")
     with pytest.raises(RuntimeError, match="scantalk is not installed"):
         bpy.ops.scantalk.animate(audio_path=str(files["wav"]))
+
+
+@pytest.mark.shared
+@pytest.mark.parametrize("relative, source, apply_as", [
+    ("data/meshes/flame/FLAME_sample.ply", "text", "SHAPE_KEYS"),
+    ("data/meshes/scans/head_scan_47k.obj", "wav", "MESH_CACHE"),
+])
+def test_real_faces_match_cli(addon, files, shared_file, tmp_path, relative, source, apply_as):
+    """FLAME_sample from text and the raw 47k head scan (holes, debris, unreferenced vertices)
+    from a wav, against `scantalk animate`'s npz of the same mesh in Blender axes."""
+    from scantalk.geometry.io import read_mesh, write_mesh
+    from scantalk.geometry.mesh import Mesh
+
+    bpy = addon
+    mesh = read_mesh(shared_file(relative))
+    blender_ply = tmp_path / "face_blender.ply"
+    write_mesh(blender_ply, Mesh(mesh.vertices @ Y_UP_TO_Z_UP.T, mesh.faces))
+    audio = ["--text", TEXT] if source == "text" else [str(files["wav"])]
+    assert cli_main(["animate", str(blender_ply), *audio, "-o", str(tmp_path / "ref.npz"), "--fps", str(FPS),
+                     "--up=+z", "--forward=-y", "-q"]) == 0
+    ref = read_npz(tmp_path / "ref.npz")
+    obj = _face_object(bpy, files, path=blender_ply)
+    kwargs = {"text": TEXT} if source == "text" else {"audio_path": str(files["wav"])}
+    assert bpy.ops.scantalk.animate(fps=FPS, apply_as=apply_as, **kwargs) == {"FINISHED"}
+    t = ref.vertices.shape[0]
+    _check_scene(bpy, t)
+    tol = (3e-4 * _diag(ref.vertices[0]) if apply_as == "SHAPE_KEYS" else 0.0) + 2e-5
+    for f in (0, t // 2, t - 1):
+        err = np.linalg.norm(_world(obj, f + 1) - ref.vertices[f], axis=1).max()
+        assert err <= tol, f"frame {f}: {err:.3g} m > {tol:.3g} m"

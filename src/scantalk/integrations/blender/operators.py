@@ -45,6 +45,9 @@ class SCANTALK_OT_animate(bpy.types.Operator):
             why = "give an audio file or a text"
         if why is None and self.audio_path and self.text:
             why = "give either an audio file or a text, not both"
+        if why is None and self.audio_path.startswith("//") and not bpy.data.filepath:
+            why = (f"the audio path {self.audio_path} is relative to the .blend, which is not saved: "
+                   "save the file or give an absolute path")
         if why is not None:
             self.report({"ERROR"}, why)
             return None
