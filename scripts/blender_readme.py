@@ -50,11 +50,16 @@ def frame_visemes(phones: list[tuple[str, float, float]], num_frames: int, fps: 
 
 
 def measure_arkit() -> dict:
-    from scantalk.pipeline import animate
     from scantalk.data.synthetic.arkit import ArkitRig
     from scantalk.data.synthetic.speech import synthesize
-    from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes
+    from scantalk.export.blendshapes import (
+        BlendshapeRig,
+        mouth_vertex_weights,
+        region_error,
+        solve_blendshapes,
+    )
     from scantalk.geometry.regions import lip_and_upper_regions
+    from scantalk.pipeline import animate
 
     ark = ArkitRig.load(SHARED / "data" / "meshes" / "arkit" / "blendshapes")
     rig = BlendshapeRig(ark.names, ark.neutral.vertices, ark.deltas, ark.neutral.faces, "arkit")
@@ -94,7 +99,7 @@ def measure_arkit() -> dict:
                           "mouthClose": float(w["mouthClose"][m].mean()),
                           "closure": float(closure[m].mean()), "mouthPucker": float(w["mouthPucker"][m].mean())}
     return {"sentence": SENTENCE, "frames": int(verts.shape[0]), "fps": FPS, "vertices": int(verts.shape[1]),
-            "lip_vertices": int(len(lip)), "shapes": len(rig.names), "solve_s": solve_s,
+            "lip_vertices": len(lip), "shapes": len(rig.names), "solve_s": solve_s,
             "solver": sol.info, "mouth_region": errors, "target_relative": 0.10,
             "met": errors["solve_mouth_weighted"]["relative"] <= 0.10, "classes": classes}
 
@@ -167,7 +172,7 @@ def render_frame() -> dict:
     keys = len(me.shape_keys.key_blocks) - 1
     return {"blender": bpy.app.version_string, "frame": frame, "frames": int(scene.frame_end),
             "shape_keys": keys, "animate_s": animate_s, "render_s": render_s, "engine": "CYCLES (CPU)",
-            "samples": 24, "resolution": 360, "vertices": int(len(me.vertices))}
+            "samples": 24, "resolution": 360, "vertices": len(me.vertices)}
 
 
 def direction_to_euler(direction: np.ndarray) -> tuple[float, float, float]:
@@ -277,7 +282,7 @@ def update_readme(section: str) -> None:
     begin, end = "<!-- blender:begin -->", "<!-- blender:end -->"
     block = f"{begin}\n{section}{end}"
     if begin in text:
-        text = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda _: block, text, flags=re.S)
+        text = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda _: block, text, flags=re.DOTALL)
     else:
         text = text.replace("## Benchmarks", f"{block}\n\n## Benchmarks", 1)
     readme.write_text(text)

@@ -13,7 +13,11 @@ import pytest
 
 from scantalk.animation import Animation
 from scantalk.data.synthetic.arkit import ArkitRig
-from scantalk.data.synthetic.articulation import num_frames_for_duration, phones_to_tracks, segments_from_phones
+from scantalk.data.synthetic.articulation import (
+    num_frames_for_duration,
+    phones_to_tracks,
+    segments_from_phones,
+)
 from scantalk.data.synthetic.head import procedural_head
 from scantalk.errors import ExportError
 from scantalk.export.blendshapes import (
@@ -99,7 +103,7 @@ def test_smoothing_reduces_frame_to_frame_jitter(procedural_case):
     noisy = verts + np.random.default_rng(0).normal(0, 3e-4, verts.shape).astype(np.float32)
     rough = solve_blendshapes(noisy, rig, FPS, smoothness=0.0)
     smooth = solve_blendshapes(noisy, rig, FPS, smoothness=0.5)
-    jitter = lambda w: float(np.abs(np.diff(w, axis=0)).mean())  # noqa: E731
+    jitter = lambda w: float(np.abs(np.diff(w, axis=0)).mean())
     assert jitter(smooth.weights) < 0.7 * jitter(rough.weights)
 
 
@@ -117,7 +121,7 @@ def test_arkit_csv_layout_and_json(tmp_path, procedural_case):
     rig, verts, _, _ = procedural_case
     sol = solve_blendshapes(verts[:40], rig, FPS)
     res = write_blendshape_weights(tmp_path / "w.csv", sol)
-    rows = list(csv.reader(open(res.path)))
+    rows = list(csv.reader(res.path.read_text().splitlines()))
     assert rows[0][:4] == ["Timecode", "BlendShapeCount", "EyeBlinkLeft", "EyeLookDownLeft"]
     assert len(rows[0]) == 2 + 52 and rows[0][-1] == "TongueOut"
     assert len(rows) == 41 and rows[1][0] == "00:00:00:00.000" and rows[1][1] == "52"

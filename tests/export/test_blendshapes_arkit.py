@@ -20,11 +20,16 @@ pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
 
 def test_arkit_solve_follows_speech(shared_file):
-    from scantalk.pipeline import animate
     from scantalk.data.synthetic.arkit import ArkitRig
     from scantalk.data.synthetic.speech import espeak_available, synthesize
-    from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes
+    from scantalk.export.blendshapes import (
+        BlendshapeRig,
+        mouth_vertex_weights,
+        region_error,
+        solve_blendshapes,
+    )
     from scantalk.geometry.regions import lip_and_upper_regions
+    from scantalk.pipeline import animate
 
     if not espeak_available():
         pytest.skip("needs espeak-ng")

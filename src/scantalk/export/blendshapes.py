@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from scantalk.errors import ExportError
 from scantalk.animation import Animation
+from scantalk.errors import ExportError
 from scantalk.export._common import ExportResult, atomic_file
 
 #: the 52 ARKit blendshape names, in Apple's documented order
@@ -433,7 +433,7 @@ def write_gltf_rig(path: str | os.PathLike[str], rig: BlendshapeRig, *,
         accessors.append(a)
         return len(accessors) - 1
 
-    f32 = lambda a: np.asarray(a, "<f4")  # noqa: E731
+    f32 = lambda a: np.asarray(a, "<f4")
     attrs = g.Attributes(POSITION=add(f32(rig.neutral), g.FLOAT, g.VEC3, True))
     indices = None
     if rig.faces is not None:

@@ -21,7 +21,7 @@ os.environ.setdefault("BLENDER_USER_DATAFILES", os.path.join(_USER, "datafiles")
 
 def _import_bpy():
     try:
-        import bpy  # noqa: F401 - Blender as a module
+        import bpy
     except ImportError as exc:
         pytest.skip(f"needs bpy (Blender as a Python module: pip install -e '.[blender]'): {exc}",
                     allow_module_level=False)

@@ -231,7 +231,7 @@ def test_linked_library_object_is_refused(addon, files, tmp_path):
     bpy.ops.wm.save_as_mainfile(filepath=str(lib))
     bpy.ops.wm.read_factory_settings(use_empty=True)
     bpy.ops.preferences.addon_enable(module=ADDON_MODULE)
-    with bpy.data.libraries.load(str(lib), link=True) as (src, dst):
+    with bpy.data.libraries.load(str(lib), link=True) as (_, dst):
         dst.objects = ["face"]
     obj = dst.objects[0]
     bpy.context.scene.collection.objects.link(obj)

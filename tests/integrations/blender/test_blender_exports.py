@@ -131,7 +131,9 @@ def test_usd_through_blender_importer(bpy, animation):
     for f in FRAMES:
         got = _world(bpy, obj, f)
         np.testing.assert_allclose(got, ref.vertices[f] @ Y_UP_TO_Z_UP.T, atol=EXACT)
-    from pxr import Usd  # fps is stage metadata, which Blender's importer does not apply
+    from pxr import (
+        Usd,  # fps is stage metadata, which Blender's importer does not apply
+    )
 
     assert Usd.Stage.Open(str(path)).GetTimeCodesPerSecond() == FPS
 
@@ -170,7 +172,7 @@ def test_gltf_exported_by_blender_reads_back(bpy, animation):
     assert bpy.ops.export_scene.gltf(filepath=str(out), export_format="GLB",
                                      export_animations=True, export_morph=True,
                                      export_normals=False, export_apply=False) == {"FINISHED"}
-    verts, faces, times = read_gltf_animation(out)
+    verts, _, times = read_gltf_animation(out)
     assert verts.shape[1] == ref.vertices.shape[1], "Blender's exporter split or merged vertices"
     frames = np.rint(times * FPS).astype(int)
     assert frames[0] == 0 and frames[-1] == T - 1

@@ -16,7 +16,7 @@ from typing import Any
 import bpy
 import numpy as np
 
-from .meshdata import evaluated_mesh, local_vertices, scene_unit_scale, world_matrix
+from .meshdata import evaluated_mesh, local_vertices, scene_unit_scale
 
 #: prefix of every shape key and modifier the add-on creates (re-runs replace only these)
 PREFIX = "scantalk"

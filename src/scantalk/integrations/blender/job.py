@@ -98,7 +98,11 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         result.update(pca_base=pca.base, pca_targets=pca.targets, pca_weights=pca.weights)
         anim.report["pca"] = {"targets": int(pca.targets.shape[0]), "max_error": pca.max_error}
     else:
-        from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, solve_blendshapes
+        from scantalk.export.blendshapes import (
+            BlendshapeRig,
+            mouth_vertex_weights,
+            solve_blendshapes,
+        )
         from scantalk.geometry.align import estimate_alignment
 
         names = tuple(str(n) for n in np.asarray(request["rig_names"]).tolist())
@@ -125,9 +129,8 @@ def write_arrays(path: str | Path, arrays: dict[str, Any]) -> None:
 
     clean = {k: (np.asarray(v, dtype=np.str_) if isinstance(v, str) else np.asarray(v))
              for k, v in arrays.items() if v is not None}
-    with atomic_path(path, suffix=".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **clean)
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **clean)
 
 
 def main(argv: list[str] | None = None) -> int:

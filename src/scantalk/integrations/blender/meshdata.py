@@ -14,14 +14,14 @@ BLENDER_UP = "+z"
 BLENDER_FORWARD = "-y"
 
 
-def local_vertices(mesh: "bpy.types.Mesh") -> np.ndarray:
+def local_vertices(mesh: bpy.types.Mesh) -> np.ndarray:
     """(V, 3) float64 vertex positions of a mesh datablock, in its object's local space."""
     co = np.empty(len(mesh.vertices) * 3, dtype=np.float32)
     mesh.vertices.foreach_get("co", co)
     return co.reshape(-1, 3).astype(np.float64)
 
 
-def triangles(mesh: "bpy.types.Mesh") -> np.ndarray:
+def triangles(mesh: bpy.types.Mesh) -> np.ndarray:
     """(F, 3) int64 triangles of a mesh (n-gons triangulated by Blender; the mesh is unchanged)."""
     mesh.calc_loop_triangles()
     tri = np.empty(len(mesh.loop_triangles) * 3, dtype=np.int32)
@@ -29,23 +29,12 @@ def triangles(mesh: "bpy.types.Mesh") -> np.ndarray:
     return tri.reshape(-1, 3).astype(np.int64)
 
 
-def world_matrix(obj: "bpy.types.Object") -> np.ndarray:
-    """The object's 4x4 world matrix as float64."""
-    return np.array(obj.matrix_world, dtype=np.float64)
-
-
 def to_world(local: np.ndarray, matrix: np.ndarray) -> np.ndarray:
     """(..., 3) local positions -> world positions under a 4x4 ``matrix``."""
     return local @ matrix[:3, :3].T + matrix[:3, 3]
 
 
-def to_local(world: np.ndarray, matrix: np.ndarray) -> np.ndarray:
-    """(..., 3) world positions -> local positions (inverse of :func:`to_world`)."""
-    inv = np.linalg.inv(matrix)
-    return world @ inv[:3, :3].T + inv[:3, 3]
-
-
-def evaluated_mesh(obj: "bpy.types.Object", depsgraph: "bpy.types.Depsgraph | None" = None
+def evaluated_mesh(obj: bpy.types.Object, depsgraph: bpy.types.Depsgraph | None = None
                    ) -> tuple[np.ndarray, np.ndarray]:
     """The object's evaluated mesh (modifiers, shape keys, current frame): local (V, 3) float64
     vertices and (F, 3) int64 triangles."""
@@ -58,7 +47,7 @@ def evaluated_mesh(obj: "bpy.types.Object", depsgraph: "bpy.types.Depsgraph | No
         ev.to_mesh_clear()
 
 
-def evaluated_world_vertices(obj: "bpy.types.Object", frame: int | None = None) -> np.ndarray:
+def evaluated_world_vertices(obj: bpy.types.Object, frame: int | None = None) -> np.ndarray:
     """(V, 3) float64 world-space vertices of the evaluated object, at ``frame`` if given."""
     scene = bpy.context.scene
     if frame is not None:
@@ -68,7 +57,7 @@ def evaluated_world_vertices(obj: "bpy.types.Object", frame: int | None = None) 
     return to_world(local, np.array(obj.evaluated_get(dg).matrix_world, dtype=np.float64))
 
 
-def scene_unit_scale(scene: "bpy.types.Scene") -> float:
+def scene_unit_scale(scene: bpy.types.Scene) -> float:
     """Metres per Blender unit: ``unit_settings.scale_length`` (1.0 unless the scene changed it)."""
     s = float(scene.unit_settings.scale_length)
     return s if s > 0 else 1.0
