@@ -59,6 +59,6 @@ def test_default_model_opens_the_mouth_on_speech_and_not_on_silence(tmp_path):
     gap = speech.vertices[:, up, 1] - speech.vertices[:, lo, 1]
     silent = animate(face, (np.zeros(32000, np.float32), 16000))
     gap_silent = silent.vertices[:, up, 1] - silent.vertices[:, lo, 1]
-    # measured: 1.0 mm on speech, 0.36 mm on silence (the model under-articulates: see its card)
+    # the measured opening on real speech and in silence is in the model card (quality.json)
     assert np.ptp(gap) > 0.5e-3  # the lips move on speech
     assert np.ptp(gap) > 2 * np.ptp(gap_silent)  # and much less on silence
