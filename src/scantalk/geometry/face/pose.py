@@ -220,7 +220,7 @@ def _profile_candidates(section2d: np.ndarray, rng: np.random.Generator, top: in
         if all(r[5] != q[5] or abs(np.angle(np.exp(1j * (r[4] - q[4])))) > np.radians(15)
                or np.linalg.norm(r[3] - q[3]) > 0.03 * r[1] or max(r[1] / q[1], q[1] / r[1]) > 1.25 for q in kept):
             kept.append(r)
-        if len(kept) == 16:
+        if len(kept) == 12:
             break
     tree = cKDTree(section2d)
     refined = []
@@ -282,7 +282,7 @@ def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray,
     _, idx = tree.query(y)
     z_f = s * x[idx] @ r.T + t
     _, qi = _reference_tree().query(q)  # q is a subset of the core points: their own normals
-    z_all = s * x[:1200] @ r.T + t  # the sample is in random order: its head is a uniform subset
+    z_all = s * x[:800] @ r.T + t  # the sample is in random order: its head is a uniform subset
     inbox = np.all((z_all > _BOX_LO) & (z_all < _BOX_HI), axis=1)
     z_b = z_all[inbox]
     if len(z_b) > len(q):
@@ -366,7 +366,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         return PoseFit(1.0, np.eye(3), np.zeros(3), 0.0, 0.0, float("inf"), 0.0, 1.0, "degenerate")
     x = (pts - c0) / r0
     tree = cKDTree(x)
-    planes = _symmetry_planes(x, tree, rng)
+    planes = _symmetry_planes(x, tree, rng, keep=2)
     vn = (v - c0) / r0
     inits: list[tuple[float, np.ndarray, np.ndarray, str]] = []
     for n, d, _ in planes:
@@ -379,7 +379,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             continue
         o = n * d
         u = (sec - o) @ e
-        for _, k, a_mat, t2 in _profile_candidates(u, rng):
+        for _, k, a_mat, t2 in _profile_candidates(u, rng, top=4):
             c_dir = e @ a_mat[:, 0] / k
             b_dir = e @ a_mat[:, 1] / k
             rot_fwd = np.stack([np.cross(b_dir, c_dir), b_dir, c_dir], 1)  # reference -> sample
@@ -395,12 +395,12 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         inits.append((s_m, np.eye(3), nose_guess - s_m * front, "kept+icp"))
     coarse = []
     for s, r, t, method in inits:
-        s, r, t = _icp(x, tree, s, r, t, iters=5, sub=250)
+        s, r, t = _icp(x, tree, s, r, t, iters=4, sub=200)
         coarse.append((_score(x, tree, s, r, t)[0], s, r, t, method))
     coarse.sort(key=lambda q: q[0])
     fits = []
-    for _, s, r, t, method in coarse[:5]:
-        s, r, t = _icp(x, tree, s, r, t, iters=14, sub=500)
+    for _, s, r, t, method in coarse[:3]:
+        s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
     if not fits:
@@ -408,7 +408,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                        seconds=time.perf_counter() - t0)
     fits.sort(key=lambda q: q[0])
     best = fits[0]
-    others = [q[0] for q in fits[1:] if rotation_angle_deg(q[2], best[2]) > 30.0]
+    others = [q[0] for q in fits[1:] + coarse[3:] if rotation_angle_deg(q[2], best[2]) > 30.0]
     margin = (min(others) - best[0]) if others else _TRUNC_M
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
