@@ -101,11 +101,11 @@ def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, align
         centre = nose + np.array([0.0, -0.01, -0.03])
     else:
         out["mouth"] = {"method": mouth.method, "has_opening": mouth.has_opening,
-                        "centre_model": mouth.centre.tolist(), "half_width_m": mouth.half_width}
+                        "centre_model": mouth.lip_contact.tolist(), "half_width_m": mouth.half_width}
         if not mouth.has_opening:
             warnings.append(f"{name}: no mouth opening found (lips found by {mouth.method}): the lips will move "
                             "but cannot part")
-        centre = 0.5 * (nose + mouth.centre) + np.array([0.0, 0.01, -0.03])
+        centre = 0.5 * (nose + mouth.lip_contact) + np.array([0.0, 0.01, -0.03])
     out["mouth_opening"] = bool(out["mouth"] and out["mouth"]["has_opening"])
     # the face: a sphere of 13 cm around the point between nose and mouth, in the user's frame
     out["focus"] = {"centre": alignment.to_user(centre).tolist(), "radius": 0.13 / alignment.scale}

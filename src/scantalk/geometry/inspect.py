@@ -219,7 +219,7 @@ def _mouth_summary(model: np.ndarray, f: np.ndarray, align: Any) -> dict[str, An
         mouth = locate_mouth(model, f)
     except MeshError as exc:
         return {"found": False, "reason": str(exc)}
-    centre = align.alignment.to_user(mouth.centre) if align is not None else mouth.centre
+    centre = align.alignment.to_user(mouth.lip_contact) if align is not None else mouth.lip_contact
     return {"found": True, "method": mouth.method, "has_opening": mouth.has_opening,
             "centre": np.round(centre, 6).tolist(), "half_width_m": round(mouth.half_width, 4)}
 

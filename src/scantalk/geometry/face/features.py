@@ -44,7 +44,9 @@ class MouthFrame:
 
     ``upper`` / ``lower`` are vertex ids along the upper / lower lip (sorted left to right, corners
     excluded); ``has_opening`` says whether they come from a real mouth-opening loop; ``method`` is
-    ``"opening"``, ``"landmarks"`` or ``"lip-line"``; ``loop`` the opening's vertex ids (or empty).
+    ``"opening"``, ``"landmarks"`` or ``"lip-line"``; ``loop`` the opening's vertex ids (or None);
+    ``lip_contact`` where the lips meet at the midline seen from the front (the rig's jaw pivot
+    is placed from ``centre``, which on FLAME lies inside the mouth).
     """
 
     centre: np.ndarray
@@ -55,6 +57,11 @@ class MouthFrame:
     has_opening: bool
     method: str
     loop: np.ndarray | None = None
+    lip_contact: np.ndarray | None = None  # (3,) where the lips meet at the midline, seen from the front
+
+    def __post_init__(self) -> None:
+        if self.lip_contact is None:
+            self.lip_contact = np.asarray(self.centre, dtype=np.float64).copy()
 
     def to_json(self) -> dict:
         return {"centre": [round(float(c), 6) for c in self.centre], "half_width": round(self.half_width, 6),
@@ -209,8 +216,15 @@ def locate_mouth(vertices: np.ndarray, faces: np.ndarray | None, landmarks68: np
         centre = 0.5 * (v[corners[0]] + v[corners[1]])
         centre[1] = 0.5 * (v[upper, 1].mean() + v[lower, 1].mean())
         centre[2] = max(v[upper, 2].max(), v[lower, 2].max())
+        # where the lips meet, seen from the front: the front-most surface at the mouth's centre
+        # (FLAME's opening loop lies inside the mouth, behind rolled-in lips)
+        contact = centre.copy()
+        near = (np.abs(v[:, 0] - centre[0]) < 0.004) & (np.abs(v[:, 1] - centre[1]) < 0.004)
+        near &= v[:, 2] < centre[2] + 0.03
+        if near.any():
+            contact[2] = max(centre[2], float(v[near, 2].max()))
         hw = 0.5 * float(v[corners[1], 0] - v[corners[0], 0])
-        return MouthFrame(centre, hw, corners, upper, lower, True, "opening", loop)
+        return MouthFrame(centre, hw, corners, upper, lower, True, "opening", loop, contact)
     if landmarks68 is not None:
         lm = np.asarray(landmarks68, dtype=np.int64).reshape(-1)
         if lm.shape[0] != 68 or lm.min() < 0 or lm.max() >= len(v):

@@ -335,6 +335,14 @@ def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray)
     return 0.5 * (float(np.minimum(df, _TRUNC_M).mean()) + back), float(inl.mean()), rms
 
 
+def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
+    from scantalk.geometry.face.features import mouth_opening_loop
+
+    _, s, r, t = fit[:4]
+    model = (s / r0) * (v - c0) @ r.T + t
+    return mouth_opening_loop(model, f, reference_face().nose_tip) is not None
+
+
 def _confidence(inliers: float, margin: float) -> float:
     # measured on the pose benchmark: right fits have 60-100 % inliers and a margin of
     # 1-4 mm; wrong ones under 45 % or a margin under 0.5 mm
@@ -408,7 +416,25 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                        seconds=time.perf_counter() - t0)
     fits.sort(key=lambda q: q[0])
     best = fits[0]
-    others = [q[0] for q in fits[1:] + coarse[3:] if rotation_angle_deg(q[2], best[2]) > 30.0]
+    # the face upside down (half a turn about the viewing axis through the nose) is the commonest
+    # near-tie: fit it explicitly, keep the better of the two and count it in the margin
+    flip = np.diag([-1.0, -1.0, 1.0])
+    nose = reference_face().nose_tip
+    s_f, r_f, t_f = _icp(x, tree, best[1], flip @ best[2], flip @ (best[3] - nose) + nose, iters=10, sub=400)
+    cost_f, inl_f, rms_f = _score(x, tree, s_f, r_f, t_f)
+    flipped = (cost_f, s_f, r_f, t_f, inl_f, rms_f, best[6] + "+flip")
+    mouth_cue = None
+    if f is not None:
+        # a mouth opening below the nose breaks the tie: upside down, none is there
+        up_ok, flip_ok = (_has_mouth_below_nose(v, f, c0, r0, q) for q in (best, flipped))
+        if up_ok != flip_ok:
+            mouth_cue = best if up_ok else flipped
+    fits.append(flipped)
+    fits.sort(key=lambda q: q[0])
+    best = fits[0] if mouth_cue is None else mouth_cue
+    others = [q[0] for q in fits if rotation_angle_deg(q[2], best[2]) > 30.0 and mouth_cue is None]
+    others += [q[0] for q in coarse[3:] if rotation_angle_deg(q[2], best[2]) > 30.0
+               and rotation_angle_deg(q[2], flip @ best[2]) > 30.0]
     margin = (min(others) - best[0]) if others else _TRUNC_M
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)

@@ -1,0 +1,333 @@
+"""Pose benchmark: rotation, scale, failure and confident-but-wrong rates of the alignment.
+
+    python benchmarks/align.py [--json align.json] [--rotations 50] [--full] [--jobs 2] [--update-readme]
+
+Every mesh in ``../shared/data/meshes`` (registered faces, other topologies, the raw scan, the
+statue, the bust; ``--full`` every VOCAset / BIWI_6 / Multiface subject, else 3 of each), crops
+(the face cut out of a Multiface head with a ragged border; the raw scan with its right side cut
+off and 8 holes) and project-generated meshes (a procedural head, the single-loop slit bust), each
+under ``--rotations`` random rotations uniform on SO(3) (``Rotation.random``), a scale cycling
+through metres / centimetres / millimetres / an arbitrary factor 10^U(-1, 1) on metres, and a
+random translation (about 0.3 m). Each case runs ``scantalk.geometry.align.estimate_alignment``
+with no hints, exactly what ``scantalk animate`` does.
+
+Truth: ``model = s0 * R0 @ file`` is each file's known frame (VOCA-frame meshes: identity in
+metres; MediaPipe cm, MeshTalk / SFM mm, +z front; Spacetime faces: camera space in mm, rotated
+in-plane, R0 the axis-aligned rotation nearest the fit of the file as stored). Where the file's
+units are arbitrary (BIWI full, the statue, the bust) ``s0`` is the fitted scale of the file as
+stored (``scale ref = self``: scale error then measures consistency, not absolute size) and only
+arbitrary factors are applied. A case succeeds with rotation error <= 10 degrees and scale error
+<= 10 %; it is confident-but-wrong when it fails with the confidence at or above the threshold.
+
+Also: the mouth (found on the aligned file mesh; distance to the 62/66 landmark midpoint where
+landmarks exist), and the alignment time of the 47k-vertex raw scan (target <= 2 s on 2 cores),
+with the load average beside every time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import platform
+import sys
+import time
+from multiprocessing import get_context
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = Path(os.environ.get("SCANTALK_SHARED", ROOT.parent / "shared"))
+MESHES = SHARED / "data" / "meshes"
+UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+ROT_TOL_DEG, SCALE_TOL = 10.0, 0.10
+README_BEGIN, README_END = "<!-- pose-benchmark:begin -->", "<!-- pose-benchmark:end -->"
+
+
+def mesh_list(full: bool) -> list[dict[str, Any]]:
+    """(name, family, path or generator, s0 or None (self), R0 kind)."""
+    pick = (lambda xs: xs) if full else (lambda xs: xs[:3])
+    out: list[dict[str, Any]] = []
+
+    def add(name: str, family: str, path: str, s0: float | None, frame: str = "identity", crop: str | None = None):
+        out.append({"name": name, "family": family, "path": path, "s0": s0, "frame": frame, "crop": crop})
+
+    add("FLAME_sample", "registered", "flame/FLAME_sample.ply", 1.0)
+    for p in pick(sorted(glob.glob(str(MESHES / "vocaset_templates/*.ply")))):
+        add(Path(p).stem, "registered", p, 1.0)
+    for p in pick(sorted(glob.glob(str(MESHES / "biwi6_templates/*.obj")))):
+        add("BIWI6_" + Path(p).stem, "registered", p, 1.0)
+    for p in pick(sorted(glob.glob(str(MESHES / "multiface_templates/*.ply")))):
+        add("multiface_" + Path(p).stem, "registered", p, 1.0)
+    add("FLAME_remeshed", "other topology", "flame/FLAME_sample_remeshed.ply", 1.0)
+    add("thanos", "other topology", "other_topologies/thanos.ply", 1.0)
+    add("mediapipe", "other topology", "other_topologies/mediapipe_canonical_face.obj", 0.01)
+    add("meshtalk", "other topology", "other_topologies/meshtalk_face_template.obj", 0.001)
+    add("sfm_3448", "other topology", "other_topologies/sfm_3448_mean.obj", 0.001)
+    add("sfm_845", "other topology", "other_topologies/sfm_reference_845.obj", 0.001)
+    for e in ("neutral", "smile", "surprise", "disgust"):
+        add(f"spacetime_{e}", "other topology", f"other_topologies/spacetime_face_{e}.ply", 0.001, "fitted-axes")
+    add("arkit_neutral", "other topology", "arkit/blendshapes/Neutral.obj", 1.0)
+    add("BIWI_full", "other topology", "biwi_full/BIWI.ply", None)
+    add("head_scan_47k", "raw scan", "scans/head_scan_47k.obj", 1.0)
+    add("igea_statue", "statue / bust", "scans/igea_statue_134k.ply", None)
+    add("max_planck_bust", "statue / bust", "scans/max_planck_bust_10k.obj", None)
+    add("multiface_face_crop", "crop", "multiface_templates/20171024.ply", 1.0, crop="face")
+    add("head_scan_partial", "crop", "scans/head_scan_47k.obj", 1.0, crop="partial")
+    add("procedural_head", "generated", "procedural:head", 1.0)
+    add("slit_bust", "generated", "procedural:bust", 1.0)
+    return out
+
+
+def load(case: dict[str, Any]):
+    from scantalk.data.synthetic.head import procedural_head, sculpted_bust
+    from scantalk.geometry.io import read_mesh
+    from scantalk.geometry.mesh import Mesh
+    from scantalk.geometry.repair import repair_mesh
+
+    if case["path"] == "procedural:head":
+        mesh = procedural_head(seed=7, resolution=5000, triangulation="random")
+    elif case["path"] == "procedural:bust":
+        mesh = sculpted_bust(seed=3, resolution=5000)
+    else:
+        mesh = read_mesh(MESHES / case["path"] if not os.path.isabs(case["path"]) else case["path"])
+        mesh = repair_mesh(mesh).mesh  # what the pipeline aligns
+    if case["crop"]:
+        v, f = mesh.vertices, mesh.faces
+        rng = np.random.default_rng(5)
+        c = v[f].mean(axis=1)
+        if case["crop"] == "face":  # the face cut out of a head, ragged border
+            ragged = 0.01 * np.sin(40 * c[:, 0]) * np.cos(30 * c[:, 1]) + 0.004 * rng.standard_normal(len(f))
+            keep = (c[:, 2] > 0.0 + ragged) & (c[:, 1] > -0.12 + ragged) & (c[:, 1] < 0.11)
+        else:  # a partial scan: the right side cut off, 8 holes
+            keep = c[:, 0] < 0.045
+            for centre in v[rng.choice(len(v), 8, replace=False)]:
+                keep &= np.linalg.norm(c - centre, axis=1) > 0.012
+        used = np.unique(f[keep])
+        remap = -np.ones(len(v), dtype=np.int64)
+        remap[used] = np.arange(len(used))
+        mesh = Mesh(v[used], remap[f[keep]])
+    return mesh
+
+
+def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
+    from scipy.spatial.transform import Rotation
+
+    from scantalk.geometry.align import _AXIS_ROTATIONS, estimate_alignment
+    from scantalk.geometry.face import CONFIDENCE_THRESHOLD
+    from scantalk.geometry.face.pose import estimate_pose, rotation_angle_deg
+
+    case, rotations, seed = args
+    mesh = load(case)
+    v, f = mesh.vertices, mesh.faces
+    s0, r0 = case["s0"], np.eye(3)
+    if case["frame"] == "fitted-axes" or s0 is None:
+        fit = estimate_pose(v, f)
+        if case["frame"] == "fitted-axes":
+            r0 = min(_AXIS_ROTATIONS, key=lambda q: rotation_angle_deg(q, fit.rotation))
+        if s0 is None:
+            s0 = fit.scale
+    rng = np.random.default_rng([seed, len(case["name"])])
+    kinds = ["m", "cm", "mm", "x"] if case["s0"] is not None else ["x"]
+    rows = []
+    for i in range(rotations):
+        rot = Rotation.random(random_state=int(rng.integers(2**31))).as_matrix()
+        kind = kinds[i % len(kinds)]
+        metres_to_user = 1.0 / UNITS[kind] if kind != "x" else float(10 ** rng.uniform(-1, 1))
+        c = s0 * metres_to_user  # file units -> user units
+        t = rng.normal(size=3) * 0.3 * metres_to_user
+        user = c * v @ rot.T + t
+        s_true, r_true = s0 / c, r0 @ rot.T
+        t0 = time.perf_counter()
+        res = estimate_alignment(user, f)
+        sec = time.perf_counter() - t0
+        al = res.alignment
+        rot_err = rotation_angle_deg(al.rotation, r_true)
+        scale_err = abs(al.scale / s_true - 1.0)
+        ok = rot_err <= ROT_TOL_DEG and scale_err <= SCALE_TOL
+        rows.append({"kind": kind, "rot_err_deg": rot_err, "scale_err": scale_err, "ok": ok,
+                     "confident": bool(res.confident), "confidence": float(res.confidence),
+                     "method": res.method, "seconds": sec})
+    return {"name": case["name"], "family": case["family"], "vertices": int(mesh.num_vertices),
+            "scale_ref": "known units" if case["s0"] is not None else "self", "cases": rows,
+            "threshold": CONFIDENCE_THRESHOLD, "loadavg": os.getloadavg()[0]}
+
+
+def mouth_checks() -> list[dict[str, Any]]:
+    """The mouth on every registered face / other topology (and the slit bust), in the aligned frame."""
+    from scantalk.data.synthetic.head import sculpted_bust
+    from scantalk.geometry.align import estimate_alignment
+    from scantalk.geometry.face.features import locate_mouth
+    from scantalk.geometry.io import read_mesh
+    from scantalk.geometry.repair import repair_mesh
+    from scantalk.errors import MeshError
+
+    lm_flame = np.loadtxt(SHARED / "data/masks/flame/landmarks68.txt").astype(int)
+    lm_arkit = np.loadtxt(MESHES / "arkit/landmarks68.txt").astype(int)
+    lm_scan = np.load(MESHES / "scans/head_scan_47k_landmarks51.npy")
+    paths = (["flame/FLAME_sample.ply", "flame/FLAME_sample_remeshed.ply"]
+             + sorted(str(Path(p).relative_to(MESHES)) for p in glob.glob(str(MESHES / "vocaset_templates/*.ply")))
+             + sorted(str(Path(p).relative_to(MESHES)) for p in glob.glob(str(MESHES / "biwi6_templates/*.obj")))
+             + sorted(str(Path(p).relative_to(MESHES)) for p in glob.glob(str(MESHES / "multiface_templates/*.ply")))
+             + sorted(str(Path(p).relative_to(MESHES)) for p in glob.glob(str(MESHES / "other_topologies/*.*")))
+             + ["arkit/blendshapes/Neutral.obj", "biwi_full/BIWI.ply", "scans/head_scan_47k.obj"])
+    out = []
+    for rel in paths + ["procedural:bust"]:
+        if rel == "procedural:bust":
+            mesh = sculpted_bust(seed=3, resolution=5000)
+            work = mesh
+        else:
+            mesh = read_mesh(MESHES / rel)
+            work = repair_mesh(mesh).mesh
+        al = estimate_alignment(work.vertices, work.faces)
+        model = al.alignment.to_model(work.vertices)
+        row: dict[str, Any] = {"mesh": rel, "confident": al.confident}
+        try:
+            m = locate_mouth(model, work.faces)
+            row.update(found=True, method=m.method)
+        except MeshError:
+            row.update(found=False, method=None)
+            out.append(row)
+            continue
+        truth = None
+        if rel.startswith("flame/FLAME_sample.ply") or rel.startswith("vocaset_templates"):
+            truth = 0.5 * (mesh.vertices[lm_flame[62]] + mesh.vertices[lm_flame[66]])
+        elif rel.startswith("arkit"):
+            truth = 0.5 * (mesh.vertices[lm_arkit[62]] + mesh.vertices[lm_arkit[66]])
+        elif rel == "scans/head_scan_47k.obj":
+            truth = 0.5 * (lm_scan[62 - 17] + lm_scan[66 - 17])
+        if truth is not None:  # distance in metres of the model frame (these files are in metres)
+            row["landmark_error_mm"] = float(np.linalg.norm(al.alignment.to_model(truth) - m.lip_contact) * 1000)
+        out.append(row)
+    return out
+
+
+def timing() -> dict[str, Any]:
+    from scantalk.geometry.align import estimate_alignment
+    from scantalk.geometry.io import read_mesh
+    from scantalk.geometry.repair import repair_mesh
+
+    mesh = repair_mesh(read_mesh(MESHES / "scans/head_scan_47k.obj")).mesh
+    times, cpu = [], []
+    for _ in range(3):
+        t0, c0 = time.perf_counter(), time.process_time()
+        estimate_alignment(mesh.vertices, mesh.faces)
+        times.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return {"mesh": "head_scan_47k", "vertices": mesh.num_vertices, "best_s": min(times), "cpu_s": min(cpu),
+            "loadavg": os.getloadavg()[0]}
+
+
+def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    order = ["registered", "other topology", "raw scan", "statue / bust", "crop", "generated"]
+    rows = []
+    for fam in order + ["all"]:
+        cases = [c for r in results if fam in ("all", r["family"]) for c in r["cases"]]
+        if not cases:
+            continue
+        rot = np.array([c["rot_err_deg"] for c in cases])
+        sc = np.array([c["scale_err"] for c in cases])
+        ok = np.array([c["ok"] for c in cases])
+        conf = np.array([c["confident"] for c in cases])
+        rows.append({"family": fam, "meshes": sum(1 for r in results if fam in ("all", r["family"])),
+                     "cases": len(cases), "rot_median": float(np.median(rot)), "rot_p95": float(np.quantile(rot, 0.95)),
+                     "scale_median": float(np.median(sc)), "ok_rate": float(ok.mean()),
+                     "failure_rate": float(1 - ok.mean()), "unsure_rate": float(1 - conf.mean()),
+                     "confident_wrong_rate": float((conf & ~ok).mean()),
+                     "seconds_median": float(np.median([c["seconds"] for c in cases]))})
+    return rows
+
+
+def markdown(data: dict[str, Any]) -> str:
+    lines = ["| meshes | n | cases | rotation error median / p95 | scale error median | within 10 deg and 10 % "
+             "| failed | of which unsure | confident but wrong | s per case |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in data["summary"]:
+        lines.append(f"| {'**all**' if r['family'] == 'all' else r['family']} | {r['meshes']} | {r['cases']} | "
+                     f"{r['rot_median']:.1f} / {r['rot_p95']:.1f} deg | {100 * r['scale_median']:.1f} % | "
+                     f"{100 * r['ok_rate']:.1f} % | {100 * r['failure_rate']:.1f} % | {100 * r['unsure_rate']:.1f} % | "
+                     f"{100 * r['confident_wrong_rate']:.1f} % | {r['seconds_median']:.2f} |")
+    allr = data["summary"][-1]
+    mouths = data["mouth"]
+    found = sum(m["found"] for m in mouths)
+    lm = [m["landmark_error_mm"] for m in mouths if "landmark_error_mm" in m]
+    lm_ok = sum(e <= 5.0 for e in lm)
+    t = data["timing"]
+    met = lambda ok: "met" if ok else "**missed**"  # noqa: E731
+    lines += ["", "| target | measured | |", "|---|---|---|",
+              f"| rotation <= 10 deg and scale <= 10 % on >= 95 % of cases | {100 * allr['ok_rate']:.1f} % | "
+              f"{met(allr['ok_rate'] >= 0.95)} |",
+              f"| confident but wrong <= 1 % | {100 * allr['confident_wrong_rate']:.1f} % | "
+              f"{met(allr['confident_wrong_rate'] <= 0.01)} |",
+              f"| mouth found on every registered face, other topology and the slit bust | {found} / {len(mouths)} | "
+              f"{met(found == len(mouths))} |",
+              f"| mouth within 5 mm of the landmark 62/66 midpoint | {lm_ok} / {len(lm)} (max {max(lm):.1f} mm) | "
+              f"{met(lm_ok == len(lm))} |",
+              f"| alignment <= 2 s on the 47k scan, 2 cores | {t['best_s']:.2f} s wall, {t['cpu_s']:.2f} s CPU "
+              f"(load average {t['loadavg']:.1f}) | {met(t['best_s'] <= 2.0)} |"]
+    return "\n".join(lines)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--rotations", type=int, default=50)
+    ap.add_argument("--full", action="store_true", help="every VOCAset / BIWI_6 / Multiface subject")
+    ap.add_argument("--jobs", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", default=None, help="comma-separated mesh names")
+    ap.add_argument("--update-readme", action="store_true", help="write the table into README.md from --json")
+    ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
+    a = ap.parse_args()
+    if a.from_json:
+        data = json.loads(a.from_json.read_text())
+    else:
+        if not MESHES.is_dir():
+            print(f"skipped: {MESHES} not found (set SCANTALK_SHARED)")
+            return 0
+        cases = mesh_list(a.full)
+        if a.only:
+            keep = set(a.only.split(","))
+            cases = [c for c in cases if c["name"] in keep]
+        t0 = time.perf_counter()
+        load0 = os.getloadavg()
+        with get_context("spawn").Pool(a.jobs) as pool:
+            results = []
+            for r in pool.imap_unordered(run_mesh, [(c, a.rotations, a.seed) for c in cases]):
+                results.append(r)
+                ok = np.mean([c["ok"] for c in r["cases"]])
+                print(f"{r['name']}: {100 * ok:.0f} % ok, load {r['loadavg']:.1f}", file=sys.stderr, flush=True)
+        results.sort(key=lambda r: [c["name"] for c in cases].index(r["name"]))
+        data = {"settings": {"rotations": a.rotations, "full": a.full, "seed": a.seed, "rot_tol_deg": ROT_TOL_DEG,
+                             "scale_tol": SCALE_TOL},
+                "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                            "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                            "wall_s": time.perf_counter() - t0},
+                "meshes": results, "summary": summarise(results), "mouth": mouth_checks(), "timing": timing()}
+        if a.json:
+            from scantalk.atomic import atomic_write_text
+
+            atomic_write_text(a.json, json.dumps(data, indent=1))
+    table = markdown(data)
+    print(table)
+    if a.update_readme:
+        readme = ROOT / "README.md"
+        text = readme.read_text()
+        if README_BEGIN not in text:
+            print("README.md has no pose-benchmark markers", file=sys.stderr)
+            return 1
+        head, rest = text.split(README_BEGIN, 1)
+        _, tail = rest.split(README_END, 1)
+        m = data["machine"]
+        note = (f"\n_{data['settings']['rotations']} random poses per mesh; generated by `python benchmarks/align.py "
+                f"--json benchmarks/results/align.json --update-readme` (load average "
+                f"{m['loadavg_start'][0]:.1f}-{m['loadavg_end'][0]:.1f} on {m['cores']} cores)._\n\n")
+        readme.write_text(head + README_BEGIN + note + table + "\n" + README_END + tail)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
