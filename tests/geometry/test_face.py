@@ -96,3 +96,17 @@ def test_reference_asset_is_current():
     ref = reference_face()
     for name in ("core_points", "core_normals", "profile", "landmarks", "nose_tip"):
         np.testing.assert_allclose(getattr(ref, name), fresh[name], atol=1e-9, err_msg=name)
+
+
+def test_the_video_camera_frames_the_face_not_the_bounding_box():
+    from scantalk.export.render import Renderer
+
+    head = procedural_head(seed=0, resolution=1500)
+    # a big block below the face (shoulders): the bounding box doubles, the face does not
+    body = Mesh(*icosphere(2, 0.25))
+    v = np.concatenate([head.vertices, body.vertices + np.array([0.0, -0.45, -0.05])])
+    f = np.concatenate([head.faces, body.faces + len(head.vertices)])
+    whole = Renderer(f, v, size=(64, 64))
+    face = Renderer(f, v, size=(64, 64), focus=((0.0, -0.02, 0.03), 0.13))
+    assert face.views[0].scale > 2.0 * whole.views[0].scale
+    assert abs(face.views[0].center[1] + 0.02) < 0.05
