@@ -6,11 +6,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scantalk.data.synthetic.head import procedural_head, reference_face_arrays, sculpted_bust
+from scantalk.data.synthetic.head import (
+    procedural_head,
+    reference_face_arrays,
+    sculpted_bust,
+)
 from scantalk.geometry import Mesh
 from scantalk.geometry.align import estimate_alignment
 from scantalk.geometry.face import CONFIDENCE_THRESHOLD, estimate_pose, fit_landmarks
-from scantalk.geometry.face.features import locate_mouth, nose_tip
+from scantalk.geometry.face.features import locate_mouth
 from scantalk.geometry.face.pose import rotation_angle_deg
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.inspect import inspect_mesh
@@ -63,7 +67,7 @@ def test_transform_and_landmarks_override_the_fit():
     ref = reference_face()
     r, k, t = _pose(3)
     pts = (ref.landmarks - t) @ r / k  # user points that map onto the reference's landmarks
-    s, rot, tr, res = fit_landmarks(pts, ref.landmark_ids)
+    s, rot, _, res = fit_landmarks(pts, ref.landmark_ids)
     assert res < 1e-9 and s == pytest.approx(k) and rotation_angle_deg(rot, r) < 1e-6
     lm68 = np.zeros((68, 3))
     lm68[ref.landmark_ids] = pts

@@ -38,7 +38,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from scantalk.errors import MeshError
-from scantalk.geometry.face.pose import CONFIDENCE_THRESHOLD, PoseFit, estimate_pose, fit_landmarks, rotation_angle_deg
+from scantalk.geometry.face.pose import (
+    CONFIDENCE_THRESHOLD,
+    PoseFit,
+    estimate_pose,
+    fit_landmarks,
+    rotation_angle_deg,
+)
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.units import UNIT_SCALE, UnitsGuess, guess_units, snap_scale
 
@@ -77,7 +83,7 @@ class Alignment:
         object.__setattr__(self, "translation", t)
 
     @classmethod
-    def from_matrix(cls, matrix: np.ndarray) -> "Alignment":
+    def from_matrix(cls, matrix: np.ndarray) -> Alignment:
         """From a 4x4 similarity matrix (uniform scale, rotation, translation)."""
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4) or not np.isfinite(m).all():

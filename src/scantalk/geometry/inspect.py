@@ -31,7 +31,7 @@ from scantalk.geometry.face.pose import rotation_angle_deg
 from scantalk.geometry.face.units import guess_units
 from scantalk.geometry.mesh import Mesh
 
-__all__ = ["inspect_mesh", "format_report", "guess_units", "find_mouth_opening"]
+__all__ = ["find_mouth_opening", "format_report", "guess_units", "inspect_mesh"]
 
 def _components(faces: np.ndarray) -> dict[str, Any]:
     n, patch = T.face_patches(faces)
@@ -74,7 +74,6 @@ def _mouth(model: np.ndarray, faces: np.ndarray, loops: list[dict[str, Any]]) ->
                 "candidates": []}
     nose = nose_tip(model)
     found = mouth_opening_loop(model, faces, nose)
-    bedges, lab, _ = T.boundary_edge_groups(faces)
     candidates = []
     hit = None
     for i, loop in enumerate(loops):

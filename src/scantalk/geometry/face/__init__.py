@@ -15,8 +15,21 @@ Boundary loops have one meaning everywhere: :func:`scantalk.geometry.topology.bo
 
 from __future__ import annotations
 
-from scantalk.geometry.face.pose import CONFIDENCE_THRESHOLD, PoseFit, estimate_pose, fit_landmarks
+from scantalk.geometry.face.pose import (
+           CONFIDENCE_THRESHOLD,
+           PoseFit,
+           estimate_pose,
+           fit_landmarks,
+)
 from scantalk.geometry.face.units import UNIT_SCALE, UnitsGuess, guess_units, snap_scale
 
-__all__ = ["CONFIDENCE_THRESHOLD", "PoseFit", "estimate_pose", "fit_landmarks", "UNIT_SCALE", "UnitsGuess",
-           "guess_units", "snap_scale"]
+__all__ = [
+           "CONFIDENCE_THRESHOLD",
+           "UNIT_SCALE",
+           "PoseFit",
+           "UnitsGuess",
+           "estimate_pose",
+           "fit_landmarks",
+           "guess_units",
+           "snap_scale",
+]

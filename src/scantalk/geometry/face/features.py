@@ -31,8 +31,15 @@ import scipy.sparse as sp
 from scantalk.errors import MeshError
 from scantalk.geometry.topology import boundary_loops
 
-__all__ = ["MouthFrame", "nose_tip", "nose_tip_index", "face_likeness", "locate_mouth", "mouth_opening_loop",
-           "lip_line"]
+__all__ = [
+    "MouthFrame",
+    "face_likeness",
+    "lip_line",
+    "locate_mouth",
+    "mouth_opening_loop",
+    "nose_tip",
+    "nose_tip_index",
+]
 
 _MOUTH_WIDTH_M = (0.02, 0.11)
 _BELOW_NOSE_M = (0.01, 0.075)

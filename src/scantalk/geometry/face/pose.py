@@ -37,7 +37,7 @@ from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.surface import plane_section, sample_surface
 from scantalk.geometry.face.units import guess_units
 
-__all__ = ["PoseFit", "estimate_pose", "fit_landmarks", "CONFIDENCE_THRESHOLD", "rotation_angle_deg"]
+__all__ = ["CONFIDENCE_THRESHOLD", "PoseFit", "estimate_pose", "fit_landmarks", "rotation_angle_deg"]
 
 #: below this the CLI says the pose is unsure and suggests --up/--forward, --landmarks, --transform
 CONFIDENCE_THRESHOLD = 0.5

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["UNIT_SCALE", "UnitsGuess", "guess_units", "snap_scale", "SNAP_TOLERANCE"]
+__all__ = ["SNAP_TOLERANCE", "UNIT_SCALE", "UnitsGuess", "guess_units", "snap_scale"]
 
 #: metres per unit
 UNIT_SCALE: dict[str, float] = {"m": 1.0, "cm": 0.01, "mm": 0.001}
