@@ -13,7 +13,8 @@ with no hints, exactly what ``scantalk animate`` does.
 
 Truth: ``model = s0 * R0 @ file`` is each file's known frame (VOCA-frame meshes: identity in
 metres; MediaPipe cm, MeshTalk / SFM mm, +z front; Spacetime faces: camera space in mm, rotated
-in-plane, R0 the axis-aligned rotation nearest the fit of the file as stored). Where the file's
+in-plane and pitched about 17 degrees, so R0 is the fit of the file as stored: ``rotation ref =
+self``, a consistency measure). Where the file's
 units are arbitrary (BIWI full, the statue, the bust) ``s0`` is the fitted scale of the file as
 stored (``scale ref = self``: scale error then measures consistency, not absolute size) and only
 arbitrary factors are applied. A case succeeds with rotation error <= 10 degrees and scale error
@@ -69,7 +70,7 @@ def mesh_list(full: bool) -> list[dict[str, Any]]:
     add("sfm_3448", "other topology", "other_topologies/sfm_3448_mean.obj", 0.001)
     add("sfm_845", "other topology", "other_topologies/sfm_reference_845.obj", 0.001)
     for e in ("neutral", "smile", "surprise", "disgust"):
-        add(f"spacetime_{e}", "other topology", f"other_topologies/spacetime_face_{e}.ply", 0.001, "fitted-axes")
+        add(f"spacetime_{e}", "other topology", f"other_topologies/spacetime_face_{e}.ply", 0.001, "fitted")
     add("arkit_neutral", "other topology", "arkit/blendshapes/Neutral.obj", 1.0)
     add("BIWI_full", "other topology", "biwi_full/BIWI.ply", None)
     add("head_scan_47k", "raw scan", "scans/head_scan_47k.obj", 1.0)
@@ -116,7 +117,7 @@ def load(case: dict[str, Any]):
 def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
     from scipy.spatial.transform import Rotation
 
-    from scantalk.geometry.align import _AXIS_ROTATIONS, estimate_alignment
+    from scantalk.geometry.align import estimate_alignment
     from scantalk.geometry.face import CONFIDENCE_THRESHOLD
     from scantalk.geometry.face.pose import estimate_pose, rotation_angle_deg
 
@@ -124,10 +125,10 @@ def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
     mesh = load(case)
     v, f = mesh.vertices, mesh.faces
     s0, r0 = case["s0"], np.eye(3)
-    if case["frame"] == "fitted-axes" or s0 is None:
+    if case["frame"] == "fitted" or s0 is None:
         fit = estimate_pose(v, f)
-        if case["frame"] == "fitted-axes":
-            r0 = min(_AXIS_ROTATIONS, key=lambda q: rotation_angle_deg(q, fit.rotation))
+        if case["frame"] == "fitted":
+            r0 = fit.rotation
         if s0 is None:
             s0 = fit.scale
     rng = np.random.default_rng([seed, len(case["name"])])
@@ -152,7 +153,8 @@ def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
                      "confident": bool(res.confident), "confidence": float(res.confidence),
                      "method": res.method, "seconds": sec})
     return {"name": case["name"], "family": case["family"], "vertices": int(mesh.num_vertices),
-            "scale_ref": "known units" if case["s0"] is not None else "self", "cases": rows,
+            "scale_ref": "known units" if case["s0"] is not None else "self",
+            "rotation_ref": "self" if case["frame"] == "fitted" else "known frame", "cases": rows,
             "threshold": CONFIDENCE_THRESHOLD, "loadavg": os.getloadavg()[0]}
 
 
@@ -257,6 +259,10 @@ def markdown(data: dict[str, Any]) -> str:
     lm_ok = sum(e <= 5.0 for e in lm)
     t = data["timing"]
     met = lambda ok: "met" if ok else "**missed**"  # noqa: E731
+    selfref = [r["name"] for r in data["meshes"] if r.get("scale_ref") == "self" or r.get("rotation_ref") == "self"]
+    if selfref:
+        lines += ["", "Reference frame measured on the file itself (consistency, not absolute truth): "
+                  + ", ".join(selfref) + "."]
     lines += ["", "| target | measured | |", "|---|---|---|",
               f"| rotation <= 10 deg and scale <= 10 % on >= 95 % of cases | {100 * allr['ok_rate']:.1f} % | "
               f"{met(allr['ok_rate'] >= 0.95)} |",
@@ -281,6 +287,8 @@ def main() -> int:
     ap.add_argument("--only", default=None, help="comma-separated mesh names")
     ap.add_argument("--update-readme", action="store_true", help="write the table into README.md from --json")
     ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
+    ap.add_argument("--merge-into", type=Path, default=None,
+                    help="rerun only --only meshes and replace them in this earlier JSON (mouth/timing kept)")
     a = ap.parse_args()
     if a.from_json:
         data = json.loads(a.from_json.read_text())
@@ -306,7 +314,18 @@ def main() -> int:
                 "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                             "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                             "wall_s": time.perf_counter() - t0},
-                "meshes": results, "summary": summarise(results), "mouth": mouth_checks(), "timing": timing()}
+                "meshes": results, "summary": summarise(results)}
+        if a.merge_into:
+            old = json.loads(a.merge_into.read_text())
+            names = {r["name"] for r in results}
+            merged = [r for r in old["meshes"] if r["name"] not in names] + results
+            order = [c["name"] for c in mesh_list(old["settings"]["full"])]
+            merged.sort(key=lambda r: order.index(r["name"]) if r["name"] in order else len(order))
+            old["meshes"], old["summary"] = merged, summarise(merged)
+            old.setdefault("reruns", []).append({"meshes": sorted(names), "machine": data["machine"]})
+            data = old
+        else:
+            data["mouth"], data["timing"] = mouth_checks(), timing()
         if a.json:
             from scantalk.atomic import atomic_write_text
 

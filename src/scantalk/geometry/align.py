@@ -17,7 +17,7 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
    plane, profile search and ICP with scale against our procedural reference face), used when its
    confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD`. A fitted rotation within
    8 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned); the scale is
-   snapped to m / cm / mm when the fit and the size agree within 30 % (or the fit alone within 8 %);
+   snapped to m / cm / mm when the fit and the size agree within a factor 1.4 (or the fit alone within 8 %);
    otherwise the fitted scale is used as is (a face sized like the reference face);
 4. otherwise the axes as given (``up``/``forward``; default y up, +z front), the units from the size
    (:func:`scantalk.geometry.face.guess_units`: an extent of 0.1-1 means metres, 10-100 cm,
@@ -215,9 +215,9 @@ def _explicit_scale(scale: float | None, units: str | None, steps: list[str]) ->
 
 
 def _fitted_units(fit_scale: float, extent_unit: UnitsGuess) -> tuple[str, float]:
-    """The unit when the fit and the size agree (within 30 %), or when the fit alone is within
-    8 % of a unit; else the fitted scale itself."""
-    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.3):
+    """The unit when the fit and the size agree (within a factor 1.4: faces differ from the
+    reference that much), or when the fit alone is within 8 % of a unit; else the fitted scale."""
+    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.4):
         return extent_unit.unit, extent_unit.scale_to_metres
     return snap_scale(fit_scale)
 

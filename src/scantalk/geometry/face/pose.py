@@ -374,7 +374,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         return PoseFit(1.0, np.eye(3), np.zeros(3), 0.0, 0.0, float("inf"), 0.0, 1.0, "degenerate")
     x = (pts - c0) / r0
     tree = cKDTree(x)
-    planes = _symmetry_planes(x, tree, rng, keep=2)
+    planes = _symmetry_planes(x, tree, rng, keep=3)
     vn = (v - c0) / r0
     inits: list[tuple[float, np.ndarray, np.ndarray, str]] = []
     for n, d, _ in planes:
@@ -387,7 +387,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             continue
         o = n * d
         u = (sec - o) @ e
-        for _, k, a_mat, t2 in _profile_candidates(u, rng, top=4):
+        for _, k, a_mat, t2 in _profile_candidates(u, rng, top=5):
             c_dir = e @ a_mat[:, 0] / k
             b_dir = e @ a_mat[:, 1] / k
             rot_fwd = np.stack([np.cross(b_dir, c_dir), b_dir, c_dir], 1)  # reference -> sample
@@ -407,7 +407,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         coarse.append((_score(x, tree, s, r, t)[0], s, r, t, method))
     coarse.sort(key=lambda q: q[0])
     fits = []
-    for _, s, r, t, method in coarse[:3]:
+    for _, s, r, t, method in coarse[:4]:
         s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
@@ -433,7 +433,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     fits.sort(key=lambda q: q[0])
     best = fits[0] if mouth_cue is None else mouth_cue
     others = [q[0] for q in fits if rotation_angle_deg(q[2], best[2]) > 30.0 and mouth_cue is None]
-    others += [q[0] for q in coarse[3:] if rotation_angle_deg(q[2], best[2]) > 30.0
+    others += [q[0] for q in coarse[4:] if rotation_angle_deg(q[2], best[2]) > 30.0
                and rotation_angle_deg(q[2], flip @ best[2]) > 30.0]
     margin = (min(others) - best[0]) if others else _TRUNC_M
     cost, s, r, t, inl, rms, method = best
