@@ -17,9 +17,9 @@ Each timed case is the median of ``--repeats`` runs (default 3; the stream and b
 ``--repeats-long`` times, default 1, the thread cases ``--repeats-threads``, default 2). The load average is recorded before and after every case.
 Real speech (LibriSpeech from ../shared) is concatenated into the 5 s / 60 s clips.
 
-    python benchmarks/animate.py --json benchmarks/results/animate.json
-    python benchmarks/animate.py --markdown benchmarks/results/animate.json   # the README table
-    python benchmarks/animate.py --markdown benchmarks/results/animate.json --update-readme
+    python benchmarks/animate.py --json docs/benchmarks/animate.json
+    python benchmarks/animate.py --markdown docs/benchmarks/animate.json   # the README table
+    python benchmarks/animate.py --markdown docs/benchmarks/animate.json --update-readme
 """
 
 from __future__ import annotations
