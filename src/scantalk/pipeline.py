@@ -18,11 +18,19 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
 from scantalk.animation import Animation
+from scantalk.assets import default_model_path
 from scantalk.constants import SAMPLE_RATE
+from scantalk.data.audio import load_audio, load_audio_array
+from scantalk.data.tts import Voice, synthesize
 from scantalk.errors import ConfigError, MeshError
+from scantalk.geometry.align import estimate_alignment, face_likeness
+from scantalk.geometry.inspect import find_mouth_opening
+from scantalk.geometry.io import read_mesh
+from scantalk.geometry.mesh import Mesh
+from scantalk.geometry.repair import repair_mesh
+from scantalk.nn.checkpoint import load_model
 from scantalk.nn.inference import predict_displacements
 
 log = logging.getLogger(__name__)
@@ -49,12 +57,9 @@ def estimate_cost(num_vertices: int, num_frames: int, threads: int = 2) -> dict[
 
 
 def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.ndarray, str | None]:
-    from scantalk.data.audio import load_audio, load_audio_array
-
     if text is not None:
         if audio is not None:
             raise ConfigError("give either an audio file or --text, not both")
-        from scantalk.data.synthetic.speech import Voice, synthesize
 
         speech = synthesize(text, Voice(voice or "en-us"), sample_rate=SAMPLE_RATE)
         return load_audio_array(speech.audio, speech.sample_rate), None
@@ -110,12 +115,6 @@ def animate(
         an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
         vertex order.
     """
-    from scantalk.geometry.align import estimate_alignment, face_likeness
-    from scantalk.geometry.inspect import find_mouth_opening
-    from scantalk.geometry.io import read_mesh
-    from scantalk.geometry.mesh import Mesh
-    from scantalk.geometry.repair import repair_mesh
-    from scantalk.nn.checkpoint import load_model
 
     t_start = time.perf_counter()
     if fps <= 0 or not np.isfinite(fps):
@@ -174,8 +173,6 @@ def animate(
         log.warning(w)
 
     if model is None:
-        from scantalk.assets import default_model_path
-
         model = load_model(default_model_path())
     elif isinstance(model, (str, Path)):
         model = load_model(model)

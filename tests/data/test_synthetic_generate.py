@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scantalk.data.synthetic import speech
+from scantalk.data import tts as speech
 from scantalk.data.synthetic.generate import SynthConfig, write_dataset
 
 pytestmark = pytest.mark.skipif(not speech.espeak_available(), reason="needs espeak-ng")

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scantalk.data.synthetic import speech
+from scantalk.data import tts as speech
 from scantalk.data.synthetic.articulation import (
     PARAMS, Style, num_frames_for_duration, phones_to_tracks, segments_from_phones,
 )

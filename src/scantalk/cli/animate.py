@@ -76,6 +76,7 @@ def _check_output(path: Path, overwrite: bool) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch (through the model): imported when the command runs, so `scantalk --help` stays fast
     from scantalk.pipeline import animate
 
     if args.audio is None and args.text is None:

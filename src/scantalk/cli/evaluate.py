@@ -17,7 +17,10 @@ import logging
 import sys
 from pathlib import Path
 
+from scantalk.data.datasets import DATASET_FORMATS, open_dataset
+from scantalk.data.splits import select_split
 from scantalk.errors import DataError
+from scantalk.evaluate.report import format_table, write_csv, write_json
 
 __all__ = ["add_parser", "run"]
 
@@ -26,7 +29,6 @@ log = logging.getLogger(__name__)
 
 def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParser:
     """Register ``evaluate`` and document every option."""
-    from scantalk.data.datasets import DATASET_FORMATS
 
     p = subparsers.add_parser(
         "evaluate",
@@ -88,10 +90,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.data.datasets import open_dataset
-    from scantalk.data.splits import select_split
-    from scantalk.evaluate.report import format_table, write_csv, write_json
-    from scantalk.evaluate.runner import PredictionFolder, evaluate_dataset, model_predictor
+    # torch (through the model): imported when the command runs, so `scantalk --help` stays fast
+    from scantalk.evaluate.runner import (
+        PredictionFolder,
+        evaluate_dataset,
+        model_predictor,
+    )
 
     kwargs = {}
     if args.faces_mesh is not None:

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from scantalk.data.synthetic.head import TRIANGULATIONS, procedural_head
 from scantalk.errors import ExportError
+from scantalk.geometry.io import write_mesh
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    from scantalk.data.synthetic.head import TRIANGULATIONS
-
     p = sub.add_parser(
         "head",
         help="write a procedural face mesh (to try scantalk without a mesh of your own)",
@@ -29,9 +29,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.data.synthetic.head import procedural_head
-    from scantalk.geometry.io import write_mesh
-
     if args.output.exists() and not args.overwrite:
         raise ExportError(f"{args.output}: already exists; pass --overwrite to replace it")
     mesh = procedural_head(seed=args.seed, resolution=args.resolution, triangulation=args.triangulation,

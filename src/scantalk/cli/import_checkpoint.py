@@ -30,6 +30,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
+    # torch: imported when the command runs, so `scantalk --help` stays fast
     from scantalk.nn.checkpoint import CONFIG_NAME, import_reference_checkpoint
 
     out = import_reference_checkpoint(args.reference, args.out_dir, num_attention_heads=args.attention_heads,

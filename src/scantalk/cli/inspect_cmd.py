@@ -7,6 +7,9 @@ import json
 import sys
 from pathlib import Path
 
+from scantalk.geometry.inspect import format_report, inspect_mesh
+from scantalk.geometry.io import read_mesh
+
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -27,9 +30,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.geometry.inspect import format_report, inspect_mesh
-    from scantalk.geometry.io import read_mesh
-
     mesh = read_mesh(args.mesh)
     info = inspect_mesh(mesh, repair=not args.no_repair)
     if args.json:

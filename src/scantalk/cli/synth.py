@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from scantalk.data.synthetic.generate import SynthConfig, write_dataset
+
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -45,8 +47,6 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from scantalk.data.synthetic.generate import SynthConfig, write_dataset
-
     fams = tuple(s.strip() for s in str(args.identities).split(",") if s.strip())
     cfg = SynthConfig(out=args.out, sequences=args.sequences, seed=args.seed, fps=args.fps, identities=fams,
                       shared_dir=args.shared_dir, procedural_count=args.procedural,

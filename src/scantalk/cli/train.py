@@ -15,7 +15,8 @@ import json
 import logging
 from pathlib import Path
 
-from scantalk.errors import ConfigError
+from scantalk.errors import ConfigError, ScanTalkError
+from scantalk.train.config import load_config
 
 __all__ = ["add_parser", "run"]
 
@@ -92,7 +93,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the training; returns 0 on success."""
-    from scantalk.train.config import load_config
+    # torch: imported when the command runs, so `scantalk --help` stays fast
     from scantalk.train.trainer import train
 
     if args.quiet:
@@ -131,8 +132,6 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``python -m scantalk.cli.train CONFIG ...``: the ``train`` command alone (same options)."""
     import sys
-
-    from scantalk.errors import ScanTalkError
 
     parser = argparse.ArgumentParser(prog="scantalk")
     sub = parser.add_subparsers(dest="command")

@@ -20,10 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import AudioError
 
 __all__ = [
-    "TARGET_SAMPLE_RATE",
     "load_audio",
     "load_audio_array",
     "audio_duration",
@@ -31,10 +31,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-#: The sample rate every scantalk audio encoder expects (Hz).
-TARGET_SAMPLE_RATE = 16000
-
 
 def _to_float(samples: np.ndarray, name: str) -> np.ndarray:
     """Integer PCM -> float64 in [-1, 1]; float input -> float64 unchanged."""
@@ -65,7 +61,7 @@ def _downmix(a: np.ndarray, name: str) -> np.ndarray:
 def load_audio_array(
     samples: np.ndarray,
     sample_rate: float,
-    target_sample_rate: int = TARGET_SAMPLE_RATE,
+    target_sample_rate: int = SAMPLE_RATE,
     *,
     name: str = "<array>",
 ) -> np.ndarray:
@@ -162,7 +158,7 @@ def _decode(path: Path) -> tuple[np.ndarray, int]:
             ) from av_exc
 
 
-def load_audio(path: str | Path, sample_rate: int = TARGET_SAMPLE_RATE) -> np.ndarray:
+def load_audio(path: str | Path, sample_rate: int = SAMPLE_RATE) -> np.ndarray:
     """Read an audio file as (N,) float32 mono in [-1, 1] at ``sample_rate`` Hz (16 kHz default).
 
     Raises:
@@ -199,7 +195,7 @@ def audio_duration(path: str | Path) -> float:
             return float(info.frames) / float(info.samplerate)
     except Exception:  # not readable by libsndfile: decode fully
         pass
-    return float(load_audio(p).shape[0]) / TARGET_SAMPLE_RATE
+    return float(load_audio(p).shape[0]) / SAMPLE_RATE
 
 
 def zero_mean_unit_variance(waveform: np.ndarray, eps: float = 1e-7) -> np.ndarray:

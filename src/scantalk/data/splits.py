@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from scantalk.data.datasets import MixedPool
 from scantalk.errors import DataError
 
 __all__ = [
@@ -197,7 +198,6 @@ def select_split(dataset: Any, split: str, protocol: str | Path | SplitProtocol 
     Raises:
         DataError: unknown split, or a split with no sequences (naming the dataset and protocol).
     """
-    from scantalk.data.datasets import MixedPool
 
     if isinstance(dataset, MixedPool):
         parts = [select_split_or_empty(d, split, protocol) for d in dataset.datasets]

@@ -14,7 +14,12 @@ from typing import Any
 
 import numpy as np
 
+from scantalk.data.masks import find_dataset_masks, load_regions
 from scantalk.errors import DataError, ScanTalkError
+from scantalk.evaluate.metrics import compute_metrics
+from scantalk.evaluate.report import save_array
+from scantalk.nn.checkpoint import load_model
+from scantalk.nn.inference import predict_displacements
 
 __all__ = ["evaluate_dataset", "PredictionFolder", "model_predictor", "resolve_masks"]
 
@@ -64,8 +69,6 @@ def model_predictor(checkpoint: str | Path, device: str = "cpu") -> Predictor:
     The model sees the sequence's neutral mesh (metres, VOCA frame) and 16 kHz audio and predicts at the
     sequence's fps; the prediction is ``template + displacement``.
     """
-    from scantalk.nn.checkpoint import load_model
-    from scantalk.nn.inference import predict_displacements
 
     model = load_model(checkpoint)
     try:
@@ -90,7 +93,6 @@ def resolve_masks(
     upper_mask: str | Path | None,
 ) -> Any:
     """Regions of one topology: the given files, else the dataset's published files in its folder, else derived."""
-    from scantalk.data.masks import find_dataset_masks, load_regions
 
     if lip_mask is None or upper_mask is None:
         root = getattr(dataset, "root", None)
@@ -139,8 +141,6 @@ def evaluate_dataset(
     Raises:
         DataError: a missing prediction (unless ``allow_missing``), nothing left to score, bad masks.
     """
-    from scantalk.evaluate.metrics import compute_metrics
-    from scantalk.evaluate.report import save_array
 
     preds, gts, tmpls, lips, uppers, names, rows = [], [], [], [], [], [], []
     masks: dict[str, Any] = {}

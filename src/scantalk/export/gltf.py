@@ -31,6 +31,7 @@ from scantalk.export._common import (
     relative_reference,
     write_wav,
 )
+from scantalk.export.render import vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -199,8 +200,6 @@ def write_gltf(
         name: node and mesh name.
     """
     import pygltflib as g
-
-    from scantalk.export.render import vertex_normals
 
     dest = Path(path)
     anim = anim.validated(dest)

@@ -41,7 +41,9 @@ class RunLog:
             os.replace(self.path, self.path.with_suffix(".csv.prev"))
         if tensorboard_dir is not None:
             try:
-                from torch.utils.tensorboard import SummaryWriter  # optional: needs the tensorboard package
+                from torch.utils.tensorboard import (
+                    SummaryWriter,  # optional: needs the tensorboard package
+                )
             except ImportError:
                 return
             self._tb = SummaryWriter(str(tensorboard_dir))

@@ -61,7 +61,13 @@ from scantalk.nn.checkpoint import load_model
 from scantalk.nn.diffusion_net import TorchOperators
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 from scantalk.train.config import TrainConfig, config_to_dict
-from scantalk.train.data import LazyItem, SplitData, array_sha, load_dataset_splits, make_loader
+from scantalk.train.data import (
+    LazyItem,
+    SplitData,
+    array_sha,
+    load_dataset_splits,
+    make_loader,
+)
 from scantalk.train.distributed import (
     DistInfo,
     all_reduce_mean,
@@ -75,7 +81,12 @@ from scantalk.train.features import FeatureCache
 from scantalk.train.losses import scantalk_loss
 from scantalk.train.masks import DatasetMasks
 from scantalk.train.runlog import RunLog
-from scantalk.train.state import existing_checkpoint, load_last, state_dict_sha256, write_checkpoint
+from scantalk.train.state import (
+    existing_checkpoint,
+    load_last,
+    state_dict_sha256,
+    write_checkpoint,
+)
 from scantalk.train.step import StepModule, seed_everything, select_device, step_seed
 
 __all__ = ["Trainer", "TrainResult", "SplitData", "train", "select_device", "seed_everything", "StepModule", "state_dict_sha256"]

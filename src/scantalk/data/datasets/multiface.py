@@ -5,7 +5,11 @@ from __future__ import annotations
 from pathlib import Path
 
 from scantalk.data.datasets.base import Check
-from scantalk.data.datasets.folder import FolderDataset, TemplateFolder, split_first_underscore
+from scantalk.data.datasets.folder import (
+    FolderDataset,
+    TemplateFolder,
+    split_first_underscore,
+)
 
 
 class Multiface(FolderDataset):

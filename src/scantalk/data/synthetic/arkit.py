@@ -22,6 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from scantalk.errors import DataError, MeshError
+from scantalk.geometry.io import read_mesh
 from scantalk.geometry.mesh import Mesh
 
 #: the 52 ARKit blendshape names, in Apple's documented order
@@ -54,7 +55,6 @@ class ArkitRig:
         Raises:
             DataError: no ``Neutral.obj``, no ``jawOpen.obj``, or a shape whose vertex count differs.
         """
-        from scantalk.geometry.io import read_mesh
 
         d = Path(directory)
         neutral_path = d / "Neutral.obj"

@@ -16,12 +16,16 @@ from pathlib import Path
 
 import numpy as np
 
-from scantalk.data.synthetic.articulation import num_frames_for_duration, phones_to_tracks
+from scantalk.data.synthetic.articulation import (
+    num_frames_for_duration,
+    phones_to_tracks,
+)
 from scantalk.data.synthetic.head import TRIANGULATIONS, procedural_head
 from scantalk.data.synthetic.phonemes import espeak_to_visemes
 from scantalk.data.synthetic.render import contact_sheet, render, write_png
 from scantalk.data.synthetic.rig import FaceRig
 from scantalk.data.synthetic.transfer import decimate
+from scantalk.data.tts import Voice, synthesize
 
 
 def _views(rig: FaceRig, verts: np.ndarray, faces: np.ndarray, size: int) -> tuple[list, list]:
@@ -41,8 +45,6 @@ def poses(out: Path, size: int = 150) -> None:
 
 
 def sequence(out: Path, text: str = "Bob fixed a warm blue map.", size: int = 120) -> list[str]:
-    from scantalk.data.synthetic.speech import Voice, synthesize
-
     head = procedural_head(seed=4, resolution=5000, triangulation="random")
     rig = FaceRig.build(head)
     utt = synthesize(text, Voice("en-us", rate=150))

@@ -32,6 +32,11 @@ from pathlib import Path
 import numpy as np
 
 from scantalk.atomic import atomic_path, atomic_save_npy, atomic_write_text
+from scantalk.constants import SAMPLE_RATE
+from scantalk.data.alignments import read_phone_alignment
+from scantalk.data.audio import load_audio
+from scantalk.data.splits import get_protocol
+from scantalk.data.synthetic.arkit import ArkitRig
 from scantalk.data.synthetic.articulation import (
     PARAMS,
     Style,
@@ -41,14 +46,10 @@ from scantalk.data.synthetic.articulation import (
 from scantalk.data.synthetic.head import TRIANGULATIONS, procedural_head
 from scantalk.data.synthetic.rig import FaceRig
 from scantalk.data.synthetic.sentences import sentences as draw_sentences
-from scantalk.data.synthetic.speech import (
-    SAMPLE_RATE,
-    Voice,
-    english_voices,
-    synthesize,
-)
 from scantalk.data.synthetic.transfer import Correspondence, decimate
+from scantalk.data.tts import Phone, Voice, english_voices, synthesize
 from scantalk.errors import ConfigError, DataError
+from scantalk.geometry.io import read_mesh, write_mesh
 from scantalk.geometry.mesh import Mesh
 
 log = logging.getLogger(__name__)
@@ -106,8 +107,6 @@ class Identity:
     def rig(self, shared: Path | None) -> object:
         if self._rig is None:
             if self.rig_kind == "arkit":
-                from scantalk.data.synthetic.arkit import ArkitRig
-
                 assert shared is not None
                 self._rig = ArkitRig.load(shared / "data" / "meshes" / "arkit" / "blendshapes")
             else:
@@ -129,14 +128,10 @@ def find_shared(shared_dir: str | Path | None = None) -> Path | None:
 
 
 def _read(path: Path) -> Mesh:
-    from scantalk.geometry.io import read_mesh
-
     return read_mesh(path)
 
 
 def _protocol(family: str) -> dict[str, tuple[str, ...]]:
-    from scantalk.data.splits import get_protocol
-
     return dict(get_protocol("scantalk", family).subjects)
 
 
@@ -257,7 +252,6 @@ PAD_BEFORE, PAD_AFTER = 0.3, 0.3
 
 def _pad(utt):  # noqa: ANN001, ANN202 - speech.Utterance
     """The utterance with ``PAD_BEFORE`` / ``PAD_AFTER`` seconds of silence and shifted phone times."""
-    from scantalk.data.synthetic.speech import Phone
 
     sr = utt.sample_rate
     a = np.concatenate([np.zeros(int(PAD_BEFORE * sr), np.float32), utt.audio,
@@ -344,7 +338,6 @@ def write_dataset(cfg: SynthConfig) -> dict:
     (root / "sequences").mkdir(parents=True, exist_ok=True)
     ids = build_identities(cfg, shared)
     by_key = {i.key: i for i in ids}
-    from scantalk.geometry.io import write_mesh
 
     for ident in ids:
         path = root / "meshes" / f"{ident.key}.ply"
@@ -434,8 +427,6 @@ def _write_sequence(folder: Path, audio: np.ndarray, verts: np.ndarray, tracks: 
 def _write_real(cfg: SynthConfig, root: Path, ids: list[Identity], by_key: dict[str, Identity],
                 shared: Path | None) -> list[str]:
     """Sequences driven by real recordings and their ARPAbet phone alignments (TSV)."""
-    from scantalk.data.alignments import read_phone_alignment
-    from scantalk.data.audio import load_audio
 
     assert cfg.real_audio is not None
     clips = _real_clips(Path(cfg.real_audio))

@@ -19,6 +19,7 @@ from dataclasses import asdict, dataclass, fields
 import numpy as np
 from scipy.spatial import Delaunay
 
+from scantalk.data.synthetic.rig import locate_mouth
 from scantalk.errors import ConfigError
 from scantalk.geometry.mesh import Mesh
 
@@ -258,6 +259,5 @@ def procedural_head(seed: int = 0, resolution: int = 4000, triangulation: str = 
 
 def head_mouth_info(mesh: Mesh) -> dict:
     """Where the mouth of a procedural head is, from its geometry (for tests and the rig's hints)."""
-    from scantalk.data.synthetic.rig import locate_mouth
 
     return locate_mouth(mesh).to_json()

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scantalk.data.synthetic import speech
+from scantalk.data import tts as speech
 from scantalk.data.synthetic.phonemes import VISEMES, arpabet_to_visemes, espeak_to_visemes
 from scantalk.data.synthetic.sentences import Grammar, sentences
 from scantalk.errors import AudioError, ConfigError

@@ -1,4 +1,4 @@
-"""Standalone libespeak-ng runner (stdlib only), used by :mod:`scantalk.data.synthetic.speech`.
+"""Standalone libespeak-ng runner (stdlib only), used by :mod:`scantalk.data.tts`.
 
 libespeak-ng keeps state between utterances (its pitch flutter runs on), so the same text and voice
 give slightly different samples and event times the second time in one process. To make the

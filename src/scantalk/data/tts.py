@@ -1,4 +1,5 @@
-"""Text to speech with phoneme timings, through libespeak-ng's C API (ctypes).
+"""Text to speech with phoneme timings, through libespeak-ng's C API (ctypes): ``scantalk animate --text``
+and the synthetic-data generator (:mod:`scantalk.data.synthetic`) both use it.
 
 ``synthesize(text, voice)`` returns 16 kHz mono float32 audio and the list of phonemes that
 espeak-ng reports through its phoneme events (``espeakINITIALIZE_PHONEME_EVENTS``), each with
@@ -22,10 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import AudioError
-
-#: sample rate of the audio this module returns (Hz)
-SAMPLE_RATE = 16000
 
 #: English base voices of espeak-ng's own (non-MBROLA) voice set ("en" is British English)
 BASE_VOICES: tuple[str, ...] = (
