@@ -1,36 +1,44 @@
-"""Shared test helpers.
+"""Suite-wide fixtures and rules (the helpers themselves are in ``tests/support/``).
 
-Tests that need the real material in ``../shared`` (meshes, audio, golden vectors) use
-the ``shared_file`` fixture, which skips with a clear reason when it is absent. The core
-suite must pass without it, on fixtures the project generates itself.
+Tests that need the real material in ``../shared`` (meshes, audio, golden vectors) use the
+``shared_file`` fixture, which skips with a clear reason when it is absent; every test that uses it
+(directly or through another fixture) is marked ``shared`` automatically. The core suite must pass
+without ../shared, on fixtures the project generates itself. Under CI (``CI`` set) a missing
+../shared is an error, so that CI never goes green with the golden tests skipped.
 """
 
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.helpers import icosphere
-
-REPO_ROOT = Path(__file__).resolve().parents[1]
-SHARED = Path(os.environ.get("SCANTALK_SHARED", REPO_ROOT.parent / "shared"))
+from tests.support.meshes import icosphere
+from tests.support.shared import REPO_ROOT, SHARED, shared_available, shared_path
 
 # Operator tests must not share a cache with the user's real cache.
 os.environ.setdefault("SCANTALK_CACHE_DIR", str(REPO_ROOT / ".pytest_cache" / "scantalk-operators"))
 
 
-def shared_path(relative: str) -> Path:
-    """Path of a file under ../shared, or skip the test when it is not there."""
-    path = SHARED / relative
-    if not path.exists():
-        pytest.skip(f"needs ../shared/{relative} (real test data, not part of the repository)")
-    return path
+def pytest_configure(config: pytest.Config) -> None:
+    if os.environ.get("CI") and not shared_available() and not os.environ.get("SCANTALK_ALLOW_NO_SHARED"):
+        raise pytest.UsageError(
+            f"CI is set but the shared test material is missing ({SHARED}): the tests marked 'shared' "
+            "(golden vectors of the published model, real meshes and audio) would all be skipped and the run "
+            "would look green without them. Provide ../shared (or SCANTALK_SHARED=/path), or set "
+            "SCANTALK_ALLOW_NO_SHARED=1 to run the core suite alone on purpose."
+        )
 
 
-@pytest.fixture
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark ``shared`` every test that uses the ``shared_file`` fixture, directly or through a fixture."""
+    for item in items:
+        if "shared_file" in getattr(item, "fixturenames", ()) and item.get_closest_marker("shared") is None:
+            item.add_marker(pytest.mark.shared)
+
+
+@pytest.fixture(scope="session")
 def shared_file():
     """``shared_file('data/meshes/flame/FLAME_sample.ply')`` -> Path, or skip."""
     return shared_path

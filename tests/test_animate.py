@@ -17,6 +17,7 @@ from scantalk.geometry.io import write_mesh
 from scantalk.geometry.mesh import Mesh
 from scantalk.nn.inference import blend_weights, window_plan
 from scantalk.pipeline import animate
+from tests.support.audio import voiced_tone
 
 
 @pytest.fixture(scope="module")
@@ -46,16 +47,8 @@ def face() -> Mesh:
     return procedural_head(seed=3, resolution=600)
 
 
-def _speech(seconds: float, sr: int = 16000, channels: int = 1) -> np.ndarray:
-    t = np.arange(int(seconds * sr)) / sr
-    env = 0.5 + 0.5 * np.sin(2 * np.pi * 3.0 * t)
-    x = 0.3 * env * np.sin(2 * np.pi * 180.0 * t) * (1 + 0.3 * np.sin(2 * np.pi * 900 * t))
-    x = x.astype(np.float32)
-    return np.stack([x] * channels, axis=1) if channels > 1 else x
-
-
 def test_output_keeps_input_vertex_count_order_and_frame(face, tiny_model_dir):
-    anim = animate(face, (_speech(1.0), 16000), model=tiny_model_dir)
+    anim = animate(face, (voiced_tone(1.0), 16000), model=tiny_model_dir)
     assert anim.vertices.dtype == np.float32
     assert anim.vertices.shape == (30, face.num_vertices, 3)
     np.testing.assert_array_equal(anim.faces, face.faces)
@@ -66,7 +59,7 @@ def test_output_keeps_input_vertex_count_order_and_frame(face, tiny_model_dir):
 
 
 def test_millimetre_mesh_is_animated_in_millimetres(face, tiny_model_dir):
-    wave = (_speech(0.6), 16000)
+    wave = (voiced_tone(0.6), 16000)
     ref = animate(face, wave, model=tiny_model_dir)
     mm = Mesh(face.vertices * 1000.0, face.faces)
     out = animate(mm, wave, model=tiny_model_dir, transform=np.diag([1e-3, 1e-3, 1e-3, 1.0]))
@@ -85,15 +78,15 @@ def test_repaired_scan_returns_results_on_the_original_vertices(face, tiny_model
     n = len(v)
     faces = np.concatenate([face.faces, [[n + 2, n + 3, n + 4]]])
     scan = Mesh(verts, faces)
-    anim = animate(scan, (_speech(0.5), 16000), model=tiny_model_dir)
+    anim = animate(scan, (voiced_tone(0.5), 16000), model=tiny_model_dir)
     assert anim.vertices.shape[1] == scan.num_vertices
     assert anim.report["repair"]  # something was reported
-    clean = animate(face, (_speech(0.5), 16000), model=tiny_model_dir)
+    clean = animate(face, (voiced_tone(0.5), 16000), model=tiny_model_dir)
     np.testing.assert_allclose(anim.vertices[:, :n], clean.vertices, atol=1e-5)
 
 
 def test_long_audio_is_windowed_and_blended_without_seams(face, tiny_model_dir):
-    wave = (_speech(3.0), 16000)
+    wave = (voiced_tone(3.0), 16000)
     one = animate(face, wave, model=tiny_model_dir, window_s=60.0)
     win = animate(face, wave, model=tiny_model_dir, window_s=1.0, overlap_s=0.3)
     assert win.report["timings"]["windows"] > 2
@@ -123,7 +116,7 @@ def test_bad_audio_gets_clear_errors(face, tiny_model_dir, tmp_path):
     corrupt.write_bytes(b"RIFF\x00\x00\x00\x00WAVEfmt garbage")
     with pytest.raises(AudioError, match="corrupt.wav"):
         animate(face, corrupt, model=tiny_model_dir)
-    nan = _speech(0.5)
+    nan = voiced_tone(0.5)
     nan[100] = np.nan
     with pytest.raises(AudioError):
         animate(face, (nan, 16000), model=tiny_model_dir)
@@ -135,38 +128,38 @@ def test_silent_and_unusual_rates_work(face, tiny_model_dir, tmp_path):
     assert np.isfinite(silent.vertices).all()
     for sr, ch in [(8000, 1), (96000, 2)]:
         path = tmp_path / f"s{sr}.wav"
-        sf.write(path, _speech(0.5, sr, ch), sr)
+        sf.write(path, voiced_tone(0.5, sr, ch), sr)
         anim = animate(face, path, model=tiny_model_dir)
         assert anim.num_frames == 15
 
 
 def test_not_a_face_and_closed_lips_are_reported(face, tiny_model_dir):
     from scantalk.data.synthetic.head import procedural_head
-    from tests.helpers import icosphere
+    from tests.support.meshes import icosphere
 
     v, f = icosphere(3, 0.1)
-    ball = animate(Mesh(v, f), (_speech(0.5), 16000), model=tiny_model_dir)
+    ball = animate(Mesh(v, f), (voiced_tone(0.5), 16000), model=tiny_model_dir)
     assert not ball.report["face_check"]["looks_like_face"]
     assert any("does not look like a face" in w for w in ball.report["warnings"])
-    assert face.num_vertices and animate(face, (_speech(0.5), 16000), model=tiny_model_dir).report["mouth_opening"]
+    assert face.num_vertices and animate(face, (voiced_tone(0.5), 16000), model=tiny_model_dir).report["mouth_opening"]
     closed = procedural_head(seed=3, resolution=600, mouth_opening=False)
-    anim = animate(closed, (_speech(0.5), 16000), model=tiny_model_dir)
+    anim = animate(closed, (voiced_tone(0.5), 16000), model=tiny_model_dir)
     assert not anim.report["mouth_opening"]
     assert any("cannot part" in w for w in anim.report["warnings"])
 
 
 def test_point_cloud_and_huge_mesh_are_refused(face, tiny_model_dir):
     with pytest.raises(MeshError, match="point cloud"):
-        animate(Mesh(face.vertices, None), (_speech(0.5), 16000), model=tiny_model_dir)
+        animate(Mesh(face.vertices, None), (voiced_tone(0.5), 16000), model=tiny_model_dir)
     with pytest.raises(MeshError, match=r"max-vertices .* about \d+ s"):
-        animate(face, (_speech(0.5), 16000), model=tiny_model_dir, max_vertices=100)
+        animate(face, (voiced_tone(0.5), 16000), model=tiny_model_dir, max_vertices=100)
 
 
 def test_cli_animate_writes_npz_and_refuses_to_overwrite(face, tiny_model_dir, tmp_path, capsys):
     mesh_path = tmp_path / "face.ply"
     write_mesh(mesh_path, face)
     wav = tmp_path / "speech.wav"
-    sf.write(wav, _speech(0.8, 22050), 22050)
+    sf.write(wav, voiced_tone(0.8, 22050), 22050)
     out = tmp_path / "anim.npz"
     args = ["animate", str(mesh_path), str(wav), "-o", str(out), "--model", str(tiny_model_dir), "--quiet"]
     assert main(args) == 0
@@ -189,7 +182,7 @@ def test_cli_animate_exports_by_extension(face, tiny_model_dir, tmp_path):
     mesh_path = tmp_path / "face.obj"
     write_mesh(mesh_path, face)
     wav = tmp_path / "speech.wav"
-    sf.write(wav, _speech(0.5), 16000)
+    sf.write(wav, voiced_tone(0.5), 16000)
     out = tmp_path / "anim.pc2"
     assert main(["animate", str(mesh_path), str(wav), "-o", str(out), "--model", str(tiny_model_dir), "-q"]) == 0
     pc2 = read_pc2(out)
@@ -209,7 +202,7 @@ def test_cli_missing_output_folder_is_a_clear_error(face, tiny_model_dir, tmp_pa
     mesh_path = tmp_path / "face.ply"
     write_mesh(mesh_path, face)
     wav = tmp_path / "speech.wav"
-    sf.write(wav, _speech(0.5), 16000)
+    sf.write(wav, voiced_tone(0.5), 16000)
     rc = main(["animate", str(mesh_path), str(wav), "-o", str(tmp_path / "nope" / "a.npz"),
                "--model", str(tiny_model_dir), "-q"])
     assert rc == 1
@@ -217,13 +210,13 @@ def test_cli_missing_output_folder_is_a_clear_error(face, tiny_model_dir, tmp_pa
 
 
 def test_export_errors_are_export_errors(face, tiny_model_dir, tmp_path):
-    anim = animate(face, (_speech(0.5), 16000), model=tiny_model_dir)
+    anim = animate(face, (voiced_tone(0.5), 16000), model=tiny_model_dir)
     with pytest.raises(ExportError):
         anim.save(tmp_path / "anim.unknown-ext")
 
 
 def test_package_animate_is_callable_again_after_touching_animation(face, tiny_model_dir):
-    wave = (_speech(0.5), 16000)
+    wave = (voiced_tone(0.5), 16000)
     first = scantalk.animate(face, wave, model=tiny_model_dir)
     assert isinstance(first, scantalk.Animation)
     second = scantalk.animate(face, wave, model=tiny_model_dir)  # once failed: the module shadowed the function
@@ -241,7 +234,7 @@ def test_cli_accepts_forward_minus_axis_and_stores_an_absolute_audio_path(face, 
     rot = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])
     mesh_path = tmp_path / "face_zup.ply"
     write_mesh(mesh_path, Mesh(face.vertices @ rot.T, face.faces))
-    sf.write(tmp_path / "speech.wav", _speech(0.5), 16000)
+    sf.write(tmp_path / "speech.wav", voiced_tone(0.5), 16000)
     monkeypatch.chdir(tmp_path)
     rc = main(["animate", "face_zup.ply", "speech.wav", "-o", "out.npz", "--model", str(tiny_model_dir),
                "--up", "+z", "--forward", "-y", "-q"])

@@ -3,21 +3,13 @@
 from __future__ import annotations
 
 import json
-import shutil
 
 import numpy as np
 import pytest
 
 from scantalk.assets import default_model_path
 from scantalk.cli import main
-
-needs_espeak = pytest.mark.skipif(
-    shutil.which("espeak-ng") is None and not any(
-        __import__("pathlib").Path(p).exists()
-        for p in ("/usr/lib/x86_64-linux-gnu/libespeak-ng.so.1", "/usr/lib/aarch64-linux-gnu/libespeak-ng.so.1")
-    ),
-    reason="needs espeak-ng (apt-get install espeak-ng)",
-)
+from tests.support.audio import needs_espeak
 
 
 def test_default_model_is_small_and_documented():
@@ -48,9 +40,9 @@ def test_readme_main_job_head_then_animate_text_to_video(tmp_path):
 @pytest.mark.slow
 @needs_espeak
 def test_default_model_opens_the_mouth_on_speech_and_not_on_silence(tmp_path):
-    from scantalk.pipeline import animate
     from scantalk.data.synthetic.head import procedural_head
     from scantalk.data.synthetic.rig import locate_mouth
+    from scantalk.pipeline import animate
 
     face = procedural_head(seed=5, resolution=3000)
     mouth = locate_mouth(face)

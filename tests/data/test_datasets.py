@@ -21,9 +21,9 @@ from scantalk.data.datasets import (
     detect_format,
     open_dataset,
 )
-from scantalk.safe_pickle import load_pickle, loads_pickle
 from scantalk.errors import DataError
-from tests.data import fixtures as fx
+from scantalk.safe_pickle import load_pickle, loads_pickle
+from tests.support import datasets as fx
 
 VOCA3 = fx.VOCASET_SUBJECTS[:2] + ["FaceTalk_170809_00138_TA"]
 

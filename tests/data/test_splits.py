@@ -6,10 +6,23 @@ import json
 
 import pytest
 
-from scantalk.data.datasets import Biwi6, GenericDataset, MixedPool, Multiface, VocasetFaceFormer
-from scantalk.data.splits import PROTOCOLS, SplitProtocol, get_protocol, select_split, split_dataset, split_names
+from scantalk.data.datasets import (
+    Biwi6,
+    GenericDataset,
+    MixedPool,
+    Multiface,
+    VocasetFaceFormer,
+)
+from scantalk.data.splits import (
+    PROTOCOLS,
+    SplitProtocol,
+    get_protocol,
+    select_split,
+    split_dataset,
+    split_names,
+)
 from scantalk.errors import DataError
-from tests.data import fixtures as fx
+from tests.support import datasets as fx
 
 
 def test_scantalk_vocaset_protocol_lists_the_published_subjects():

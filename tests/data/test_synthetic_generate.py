@@ -122,7 +122,6 @@ def test_cli_synth_writes_a_dataset(tmp_path):
 
 @pytest.mark.slow
 def test_scantalk_train_reads_the_synthetic_dataset(tmp_path):
-    pytest.importorskip("scantalk.train.trainer")
     from scantalk.cli import main
 
     repo = Path(__file__).resolve().parents[2]

@@ -7,7 +7,11 @@ import pytest
 
 from scantalk.data import tts as speech
 from scantalk.data.synthetic.articulation import (
-    PARAMS, Style, num_frames_for_duration, phones_to_tracks, segments_from_phones,
+    PARAMS,
+    Style,
+    num_frames_for_duration,
+    phones_to_tracks,
+    segments_from_phones,
 )
 from scantalk.data.synthetic.head import TRIANGULATIONS, HeadParams, procedural_head
 from scantalk.data.synthetic.phonemes import BILABIAL, OPEN_VOWELS

@@ -6,7 +6,11 @@ import numpy as np
 import pytest
 
 from scantalk.data import tts as speech
-from scantalk.data.synthetic.phonemes import VISEMES, arpabet_to_visemes, espeak_to_visemes
+from scantalk.data.synthetic.phonemes import (
+    VISEMES,
+    arpabet_to_visemes,
+    espeak_to_visemes,
+)
 from scantalk.data.synthetic.sentences import Grammar, sentences
 from scantalk.errors import AudioError, ConfigError
 

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from scantalk.evaluate import compute_metrics
 from scantalk.errors import DataError
+from scantalk.evaluate import compute_metrics
 
 
 def _loop_reference(preds, gts, tmpls, lips, upper):

@@ -8,12 +8,20 @@ import numpy as np
 import pytest
 import scipy.io
 
+from scantalk.data.masks import (
+    find_dataset_masks,
+    load_regions,
+    read_landmarks,
+    read_vertex_mask,
+)
 from scantalk.errors import DataError
 from scantalk.geometry.io import read_mesh
-from scantalk.data.masks import find_dataset_masks, load_regions, read_landmarks, read_vertex_mask
-from scantalk.geometry.regions import boundary_loops, find_lip_and_upper_regions, lip_and_upper_regions
-from tests.data.fixtures import synthetic_face
-from tests.helpers import grid_mesh, icosphere
+from scantalk.geometry.regions import (
+    boundary_loops,
+    find_lip_and_upper_regions,
+    lip_and_upper_regions,
+)
+from tests.support.meshes import grid_mesh, icosphere, synthetic_face
 
 
 def _iou(a: np.ndarray, b: np.ndarray) -> tuple[float, float]:

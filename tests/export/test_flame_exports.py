@@ -8,17 +8,15 @@ import pytest
 import trimesh
 
 from scantalk.export import write_animation
-from tests.support.animations import make_animation
 from tests.export.test_gltf import decode_animation
+from tests.support.animations import make_animation
 
 pytestmark = pytest.mark.shared
 
 
 @pytest.fixture(scope="module")
-def flame_animation(request):
-    from tests.conftest import shared_path
-
-    mesh = trimesh.load(shared_path("data/meshes/flame/FLAME_sample.ply"), process=False)
+def flame_animation(shared_file):
+    mesh = trimesh.load(shared_file("data/meshes/flame/FLAME_sample.ply"), process=False)
     v0 = np.asarray(mesh.vertices, np.float32)
     f = np.asarray(mesh.faces, np.int64)
     t = np.arange(40) / 30

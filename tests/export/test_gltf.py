@@ -12,8 +12,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.gltf import pca_basis
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from tests.support.animations import make_animation, talking_sphere
 
 _DTYPES = {5120: "i1", 5121: "u1", 5122: "<i2", 5123: "<u2", 5125: "<u4", 5126: "<f4"}
 _WIDTH = {"SCALAR": 1, "VEC2": 2, "VEC3": 3, "VEC4": 4, "MAT4": 16}

@@ -10,8 +10,7 @@ import trimesh
 
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from tests.support.animations import make_animation, talking_sphere
 
 
 @pytest.fixture(scope="module")

@@ -10,8 +10,7 @@ import pytest
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.pointcache import read_mdd, read_pc2, write_mdd, write_pc2
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from tests.support.animations import make_animation, talking_sphere
 
 # 2 frames x 3 points, values chosen to be exact in float32
 FRAMES = np.array([[[0.0, 1.0, 2.0], [3.0, 4.0, 5.0], [-1.5, 0.25, 8.0]],

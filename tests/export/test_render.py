@@ -7,7 +7,7 @@ import pytest
 
 from scantalk.errors import ExportError
 from scantalk.export.render import Renderer, rasterize, vertex_normals
-from tests.helpers import grid_mesh, icosphere
+from tests.support.meshes import grid_mesh, icosphere
 
 
 def test_sphere_covers_the_expected_disc():

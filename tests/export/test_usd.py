@@ -9,8 +9,7 @@ from pxr import Usd, UsdGeom, UsdMedia
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.usd import read_usd
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from tests.support.animations import make_animation, talking_sphere
 
 
 @pytest.mark.parametrize("ext", [".usd", ".usda", ".usdc"])

@@ -10,7 +10,7 @@ import soundfile as sf
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from tests.support.animations import make_animation
-from tests.helpers import icosphere
+from tests.support.meshes import icosphere
 
 FPS = 10
 

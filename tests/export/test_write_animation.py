@@ -9,10 +9,8 @@ import numpy as np
 import pytest
 
 from scantalk.errors import ExportError
-from scantalk.export import FORMATS, detect_format, write_animation
-from scantalk.export import mesh_sequence
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from scantalk.export import FORMATS, detect_format, mesh_sequence, write_animation
+from tests.support.animations import make_animation, talking_sphere
 
 SINGLE_FILE = ["a.npz", "a.pc2", "a.mdd", "a.gltf", "a.glb", "a.usd", "a.usda", "a.usdc"]
 

@@ -6,8 +6,13 @@ import numpy as np
 import pytest
 
 from scantalk.errors import MeshError
-from scantalk.geometry.align import Alignment, estimate_alignment, guess_units, rotation_from_up_forward
-from tests.helpers import icosphere
+from scantalk.geometry.align import (
+    Alignment,
+    estimate_alignment,
+    guess_units,
+    rotation_from_up_forward,
+)
+from tests.support.meshes import icosphere
 
 
 def _face_like() -> tuple[np.ndarray, np.ndarray]:

@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 
 from scantalk.geometry import cache as cache_mod
-from scantalk.geometry.cache import FORMAT_VERSION, OperatorCache, get_operators, operator_key
-from tests.helpers import icosphere
+from scantalk.geometry.cache import (
+    FORMAT_VERSION,
+    OperatorCache,
+    get_operators,
+    operator_key,
+)
+from tests.support.meshes import icosphere
 
 
 @pytest.fixture

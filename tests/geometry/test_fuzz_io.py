@@ -18,8 +18,8 @@ from scantalk.errors import MeshError
 from scantalk.geometry import Mesh, read_mesh, write_mesh
 from scantalk.geometry.inspect import inspect_mesh
 from scantalk.geometry.repair import repair_mesh
-from tests.conftest import SHARED
-from tests.helpers import icosphere
+from tests.support.meshes import icosphere
+from tests.support.shared import SHARED
 
 _NUM = re.compile(rb"-?\d+(?:\.\d+)?(?:[eE][-+]?\d+)?")
 
@@ -135,6 +135,7 @@ _REAL = [
 ]
 
 
+@pytest.mark.shared
 @pytest.mark.parametrize("relative", _REAL)
 def test_fuzz_real_meshes(tmp_path, relative):
     src = SHARED / relative

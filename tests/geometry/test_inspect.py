@@ -10,8 +10,7 @@ import pytest
 from scantalk.cli import main
 from scantalk.geometry import Mesh, inspect_mesh, read_mesh, write_mesh
 from scantalk.geometry.inspect import format_report, guess_units
-from tests.geometry._meshgen import face_with_mouth, two_spheres
-from tests.helpers import icosphere
+from tests.support.meshes import face_with_mouth, icosphere, two_spheres
 
 
 def test_clean_closed_mesh():

@@ -12,7 +12,7 @@ import pytest
 
 from scantalk.errors import MeshError
 from scantalk.geometry import Mesh, read_mesh, write_mesh
-from tests.helpers import grid_mesh, icosphere
+from tests.support.meshes import grid_mesh, icosphere
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ from scantalk.geometry.operators import (
     vertex_mass,
     vertex_normals,
 )
-from tests.helpers import grid_mesh, icosphere
+from tests.support.meshes import grid_mesh, icosphere
 
 GOLDEN = ["FLAME_sample", "mediapipe_canonical", "sfm_mean_3448"]
 

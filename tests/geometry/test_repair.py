@@ -13,9 +13,8 @@ from scipy.spatial import cKDTree
 from scantalk.errors import MeshError
 from scantalk.geometry import Mesh, read_mesh, repair_mesh
 from scantalk.geometry import topology as T
-from tests.conftest import SHARED
-from tests.geometry._meshgen import face_with_mouth, two_spheres
-from tests.helpers import grid_mesh, icosphere
+from tests.support.meshes import face_with_mouth, grid_mesh, icosphere, two_spheres
+from tests.support.shared import SHARED
 
 
 def _canon(faces: np.ndarray) -> np.ndarray:
@@ -262,6 +261,7 @@ def _shared_glob(pattern: str) -> list[Path]:
     return paths
 
 
+@pytest.mark.shared
 @pytest.mark.parametrize("pattern", [
     "data/meshes/flame/FLAME_sample.ply",
     "data/meshes/vocaset_templates/*.ply",
@@ -273,6 +273,7 @@ def test_identity_on_published_templates(pattern):
         _assert_identity(read_mesh(path))
 
 
+@pytest.mark.shared
 def test_biwi_flaps_are_reported_not_removed():
     path = _shared_glob("data/meshes/biwi6_templates/F1.obj")[0]
     res = repair_mesh(read_mesh(path))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from scantalk.geometry import topology as T
-from tests.helpers import grid_mesh, icosphere
+from tests.support.meshes import grid_mesh, icosphere
 
 
 def test_edges_valence_and_boundary_of_a_grid():

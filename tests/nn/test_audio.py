@@ -23,7 +23,8 @@ from scantalk.nn.audio import (
     mel_filter_bank,
     normalize_waveform,
 )
-from tests.helpers import reference_num_frames
+from tests.support.audio import harmonic_speech
+from tests.support.models import reference_num_frames
 
 SSL_TINY = {
     "hidden_size": 32,
@@ -47,20 +48,6 @@ TINY_HF = {
 
 def tiny_config(kind: str, **changes) -> AudioEncoderConfig:
     return AudioEncoderConfig(kind=kind, hf_config=TINY_HF[kind], mel_dim=24, **changes)
-
-
-def speechlike(n: int, batch: int = 1, seed: int = 0) -> torch.Tensor:
-    """A harmonic signal with a moving pitch and syllable-rate envelope, plus noise (float32)."""
-    g = np.random.default_rng(seed)
-    t = np.arange(n) / 16000.0
-    out = []
-    for b in range(batch):
-        f0 = 120 + 30 * np.sin(2 * np.pi * 0.7 * t + b)
-        phase = 2 * np.pi * np.cumsum(f0) / 16000.0
-        sig = sum(np.sin(k * phase) / k for k in range(1, 6))
-        env = 0.5 + 0.5 * np.sin(2 * np.pi * 4 * t + b) ** 2
-        out.append(0.1 * env * sig + 0.005 * g.standard_normal(n))
-    return torch.tensor(np.stack(out), dtype=torch.float32)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -110,7 +97,7 @@ def test_frame_rules_reference_and_ours():
 def test_normalize_waveform_matches_wav2vec2_feature_extractor():
     from transformers import Wav2Vec2FeatureExtractor
 
-    x = speechlike(20000, seed=3)[0].numpy() * 3 + 0.2
+    x = harmonic_speech(20000, seed=3)[0].numpy() * 3 + 0.2
     fe = Wav2Vec2FeatureExtractor(do_normalize=True, return_attention_mask=False)
     ref = fe(x, sampling_rate=16000, return_tensors="np").input_values[0]
     ours = normalize_waveform(x)
@@ -143,7 +130,7 @@ def test_mel_filter_bank_and_log_mel_match_whisper_feature_extractor():
     ref_fb = hf_mel(num_frequency_bins=201, num_mel_filters=80, min_frequency=0.0, max_frequency=8000.0,
                     sampling_rate=16000, norm="slaney", mel_scale="slaney").T
     np.testing.assert_allclose(mel_filter_bank(), ref_fb, atol=1e-7)
-    x = speechlike(24000, seed=1)
+    x = harmonic_speech(24000, seed=1)
     padded = torch.nn.functional.pad(x, (0, 480000 - x.shape[1]))
     ours = log_mel_spectrogram(padded)
     ref = WhisperFeatureExtractor(feature_size=80)(x[0].numpy(), sampling_rate=16000, return_tensors="np").input_features
@@ -161,7 +148,7 @@ def test_forward_shapes_any_fps(kind):
     torch.manual_seed(0)
     enc = build_audio_encoder(tiny_config(kind)).eval()
     assert isinstance(enc, AudioEncoder)
-    x = speechlike(int(16000 * 1.3), batch=2)
+    x = harmonic_speech(int(16000 * 1.3), batch=2)
     for fps in (25, 30, 60):
         t = reference_num_frames(x.shape[1], fps)
         y = enc(x, t)
@@ -177,7 +164,7 @@ def test_forward_shapes_any_fps(kind):
 @pytest.mark.parametrize("kind", KINDS)
 def test_bad_input_raises_audio_error(kind):
     enc = build_audio_encoder(tiny_config(kind)).eval()
-    good = speechlike(8000)
+    good = harmonic_speech(8000)
     cases = [
         (torch.zeros(1, 399), 5, "shorter than one frame"),
         (good[0], 5, "shape"),
@@ -214,7 +201,7 @@ def test_a_few_training_steps_reduce_a_tiny_loss(kind):
     head = torch.nn.Linear(enc.output_dim, 3)
     params = [p for p in enc.parameters() if p.requires_grad] + list(head.parameters())
     opt = torch.optim.Adam(params, lr=3e-3)
-    x = speechlike(16000, batch=2, seed=5)
+    x = harmonic_speech(16000, batch=2, seed=5)
     t = reference_num_frames(x.shape[1], 30)
     target = torch.sin(torch.linspace(0, 6, t))[None, :, None].repeat(2, 1, 3) * torch.tensor([1.0, -0.5, 0.25])
     enc.train()
@@ -254,7 +241,7 @@ def test_freeze_all_has_no_trainable_parameters_and_stays_in_eval(kind):
     parent = torch.nn.Sequential(enc)
     parent.train()
     assert not enc.training and not any(m.training for m in enc.modules())
-    x = speechlike(8000)
+    x = harmonic_speech(8000)
     torch.testing.assert_close(enc(x, 12), enc(x, 12))
 
 
@@ -265,7 +252,7 @@ def test_whisper_freeze_cnn_freezes_conv_front_end():
 
 
 def test_spec_augment_and_dropout_only_in_training():
-    x = speechlike(16000)
+    x = harmonic_speech(16000)
     torch.manual_seed(0)
     enc = build_audio_encoder(tiny_config("hubert", dropout=0.0, layerdrop=0.0, mask_time_prob=0.5))
     enc.eval()
@@ -290,7 +277,7 @@ def test_spec_augment_and_dropout_only_in_training():
 def test_extract_features_is_eval_no_grad_and_restores_mode():
     enc = build_audio_encoder(tiny_config("hubert"))
     enc.train()
-    x = speechlike(12000)
+    x = harmonic_speech(12000)
     feats = extract_features(enc, x[0].numpy(), 20)
     assert enc.training
     assert feats.shape == (1, 20, 32) and not feats.requires_grad
@@ -304,7 +291,14 @@ def test_extract_features_is_eval_no_grad_and_restores_mode():
 
 @pytest.mark.parametrize("kind", ["hubert", "wav2vec2", "wavlm"])
 def test_pretrained_from_a_local_directory(kind, tmp_path):
-    from transformers import HubertConfig, HubertModel, Wav2Vec2Config, Wav2Vec2Model, WavLMConfig, WavLMModel
+    from transformers import (
+        HubertConfig,
+        HubertModel,
+        Wav2Vec2Config,
+        Wav2Vec2Model,
+        WavLMConfig,
+        WavLMModel,
+    )
 
     cls = {"hubert": (HubertConfig, HubertModel), "wav2vec2": (Wav2Vec2Config, Wav2Vec2Model),
            "wavlm": (WavLMConfig, WavLMModel)}[kind]
@@ -323,7 +317,7 @@ def test_pretrained_from_a_local_directory(kind, tmp_path):
     enc.eval()
     enc.save_pretrained(tmp_path / "ours")
     again = build_audio_encoder(AudioEncoderConfig(kind=kind, pretrained=str(tmp_path / "ours"))).eval()
-    x = speechlike(9000)
+    x = harmonic_speech(9000)
     torch.testing.assert_close(again(x, 17), enc(x, 17))
 
 
@@ -336,7 +330,7 @@ def test_architecture_config_rebuilds_offline(kind):
     arch = AudioEncoderConfig.from_dict(json.loads(json.dumps(arch.to_dict())))
     rebuilt = build_audio_encoder(arch).eval()
     rebuilt.load_state_dict(enc.state_dict(), strict=True)
-    x = speechlike(8000)
+    x = harmonic_speech(8000)
     torch.testing.assert_close(rebuilt(x, 13), enc(x, 13))
 
 
@@ -391,9 +385,8 @@ def _reference_keys(path) -> dict[str, tuple[int, ...]]:
 
 
 @pytest.fixture(scope="module")
-def golden_small():
-    from tests.conftest import shared_path
-
+def golden_small(shared_file):
+    shared_path = shared_file
     cfg = json.loads(shared_path("parity/scantalk_small_config.json").read_text())
     npz = np.load(shared_path("parity/scantalk_small.npz"))
     from safetensors.numpy import load_file

@@ -22,10 +22,18 @@ from scantalk.nn.checkpoint import (
     load_reference_state_dict,
     save_checkpoint,
 )
-from scantalk.nn.reference_keys import infer_reference_config, ours_to_reference, reference_to_ours
+from scantalk.nn.reference_keys import (
+    infer_reference_config,
+    ours_to_reference,
+    reference_to_ours,
+)
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
-from tests.helpers import reference_num_frames
-from tests.nn._nn_helpers import flame_ops_from_npz, randomize_last_layer, speechlike, sphere_ops, sphere_surface
+from tests.support.audio import speechlike
+from tests.support.models import (
+    flame_ops_from_npz,
+    randomize_last_layer,
+    reference_num_frames,
+)
 
 #: a reference-shaped small HuBERT: standard kernels, head size 64 (so heads = hidden / 64 is right)
 REF_HUBERT = {"hidden_size": 64, "num_hidden_layers": 1, "num_attention_heads": 1, "intermediate_size": 96,
@@ -50,18 +58,12 @@ def model() -> ScanTalk:
     return m.eval()
 
 
-@pytest.fixture(scope="module")
-def sphere():
-    v, _, _ = sphere_surface(2, 128)
-    return torch.from_numpy(v).float(), sphere_ops(2, 128)  # k = 128: the published models' (not in the weights)
-
-
-def _outputs(m: ScanTalk, sphere) -> torch.Tensor:
-    verts, ops = sphere
+def _outputs(m: ScanTalk, torch_sphere_k128) -> torch.Tensor:
+    verts, ops = torch_sphere_k128
     return m.predict(verts, speechlike(9600, seed=3), ops, fps=30)
 
 
-def test_save_load_round_trip_is_exact(model, sphere, tmp_path):
+def test_save_load_round_trip_is_exact(model, torch_sphere_k128, tmp_path):
     out = save_checkpoint(model, tmp_path / "ckpt", extra={"epoch": 7})
     assert sorted(p.name for p in out.iterdir()) == ["README.md", CONFIG_NAME, WEIGHTS_NAME]  # no temp files left
     doc = json.loads((out / CONFIG_NAME).read_text())
@@ -73,8 +75,8 @@ def test_save_load_round_trip_is_exact(model, sphere, tmp_path):
     assert loaded.config.latent == model.config.latent
     for (k, a), (k2, b) in zip(model.state_dict().items(), loaded.state_dict().items()):
         assert k == k2 and torch.equal(a, b), k
-    assert torch.equal(_outputs(model, sphere), _outputs(loaded, sphere))
-    assert torch.equal(_outputs(load_model(out / CONFIG_NAME), sphere), _outputs(model, sphere))
+    assert torch.equal(_outputs(model, torch_sphere_k128), _outputs(loaded, torch_sphere_k128))
+    assert torch.equal(_outputs(load_model(out / CONFIG_NAME), torch_sphere_k128), _outputs(model, torch_sphere_k128))
 
 
 def test_save_is_atomic_and_overwrites(model, tmp_path):
@@ -151,19 +153,19 @@ def _fake_reference(state: dict[str, torch.Tensor], path: Path) -> Path:
     return path
 
 
-def test_reference_import_round_trip_random_model(model, sphere, tmp_path):
+def test_reference_import_round_trip_random_model(model, torch_sphere_k128, tmp_path):
     ref_sd = ours_to_reference(model.state_dict())
     assert "audio_encoder.encoder.pos_conv_embed.conv.weight_g" in ref_sd
     assert not any("parametrizations" in k for k in ref_sd)
     src = _fake_reference(ref_sd, tmp_path / "scantalk_mse.pth.tar")
     direct = load_model(src)
-    assert torch.equal(_outputs(direct, sphere), _outputs(model, sphere))
+    assert torch.equal(_outputs(direct, torch_sphere_k128), _outputs(model, torch_sphere_k128))
     out = import_reference_checkpoint(src, tmp_path / "imported")
     doc = json.loads((out / CONFIG_NAME).read_text())
     assert doc["extra"]["imported_from"] == "scantalk_mse.pth.tar" and len(doc["extra"]["sha256"]) == 64
     assert "CC BY-NC" in (out / "README.md").read_text()
     reloaded = load_model(out)
-    assert torch.equal(_outputs(reloaded, sphere), _outputs(model, sphere))
+    assert torch.equal(_outputs(reloaded, torch_sphere_k128), _outputs(model, torch_sphere_k128))
     with pytest.raises(CheckpointError, match="already holds"):
         import_reference_checkpoint(src, out)
     import_reference_checkpoint(src, out, overwrite=True)

@@ -9,9 +9,14 @@ import torch
 
 from scantalk.errors import ConfigError, MeshError, OperatorError
 from scantalk.nn import diffusion_net as dn
-from scantalk.nn.diffusion_net import fused, reference
-from scantalk.nn.diffusion_net import DIFFUSION_TIME_MIN, DiffusionNet, TorchOperators
-from tests.nn._nn_helpers import flame_ops_from_npz, sphere_ops, sphere_surface
+from scantalk.nn.diffusion_net import (
+    DIFFUSION_TIME_MIN,
+    DiffusionNet,
+    TorchOperators,
+    fused,
+    reference,
+)
+from tests.support.models import flame_ops_from_npz, sphere_ops, sphere_surface
 
 
 @pytest.fixture(autouse=True)

@@ -8,16 +8,22 @@ import numpy as np
 import pytest
 import torch
 
-from scantalk.errors import AudioError, ConfigError, MeshError, OperatorError, ScanTalkError
+from scantalk.errors import (
+    AudioError,
+    ConfigError,
+    MeshError,
+    OperatorError,
+    ScanTalkError,
+)
 from scantalk.frames import num_frames
 from scantalk.nn.audio import AudioEncoderConfig
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 from scantalk.nn.temporal import TEMPORAL_KINDS
-from tests.helpers import reference_num_frames
-from tests.nn._nn_helpers import (
+from tests.support.audio import speechlike
+from tests.support.models import (
     flame_ops_from_npz,
     randomize_last_layer,
-    speechlike,
+    reference_num_frames,
     sphere_ops,
     sphere_surface,
     tiny_config,
@@ -30,12 +36,6 @@ def tiny_model() -> ScanTalk:
     m = ScanTalk(tiny_config())
     randomize_last_layer(m)
     return m.eval()
-
-
-@pytest.fixture(scope="module")
-def sphere():
-    v, f, surf = sphere_surface()
-    return torch.from_numpy(v).float(), sphere_ops()
 
 
 def test_config_json_round_trip_and_validation():
@@ -67,16 +67,16 @@ def test_submodules_are_named_like_the_reference():
     assert "temporal" in dict(ScanTalk(tiny_config(audio_kind="mel", temporal="gru")).named_children())
 
 
-def test_untrained_model_returns_the_template_exactly(sphere):
-    verts, ops = sphere
+def test_untrained_model_returns_the_template_exactly(torch_sphere):
+    verts, ops = torch_sphere
     m = ScanTalk(tiny_config(audio_kind="mel")).eval()
     out = m.predict(verts, speechlike(16000), ops, fps=30)
     assert out.shape == (num_frames(16000, 30), verts.shape[0], 3)
     assert torch.equal(out, verts[None].expand_as(out))
 
 
-def test_forward_is_template_plus_geometry_first_decoder(tiny_model, sphere):
-    verts, ops = sphere
+def test_forward_is_template_plus_geometry_first_decoder(tiny_model, torch_sphere):
+    verts, ops = torch_sphere
     wav = speechlike(12000)
     with torch.no_grad():
         out = tiny_model(verts, wav, ops, 11)
@@ -91,8 +91,8 @@ def test_forward_is_template_plus_geometry_first_decoder(tiny_model, sphere):
     assert (out[0] - out[5]).abs().max() > 1e-7  # differently per frame
 
 
-def test_decode_over_frames_equals_a_per_frame_loop(tiny_model, sphere):
-    verts, ops = sphere
+def test_decode_over_frames_equals_a_per_frame_loop(tiny_model, torch_sphere):
+    verts, ops = torch_sphere
     with torch.no_grad():
         geom = tiny_model.encode_mesh(verts, ops)
         lat = torch.randn(9, 16, generator=torch.Generator().manual_seed(4))
@@ -101,8 +101,8 @@ def test_decode_over_frames_equals_a_per_frame_loop(tiny_model, sphere):
     assert float((batched - loop).abs().max() / loop.abs().max()) < 1e-5
 
 
-def test_predict_frame_count_follows_fps(tiny_model, sphere):
-    verts, ops = sphere
+def test_predict_frame_count_follows_fps(tiny_model, torch_sphere):
+    verts, ops = torch_sphere
     wav = speechlike(32000)
     # the project's one rule: the animation lasts as long as the audio (2 s)
     assert tiny_model.predict(verts, wav, ops, fps=30).shape[0] == 60 == num_frames(32000, 30)
@@ -110,23 +110,23 @@ def test_predict_frame_count_follows_fps(tiny_model, sphere):
     assert tiny_model.predict(verts, wav.numpy(), ops).shape[0] == 60  # numpy, default fps 30
 
 
-def test_predict_accepts_surface_operators_and_restores_mode(sphere):
-    verts, _ = sphere
+def test_predict_accepts_surface_operators_and_restores_mode(torch_sphere):
+    verts, _ = torch_sphere
     m = ScanTalk(tiny_config(audio_kind="mel"))
     m.train()
     out = m.predict(verts.numpy(), speechlike(8000), sphere_surface()[2], fps=30)
     assert out.shape[1:] == verts.shape and m.training
 
 
-def test_silence_is_valid_and_finite(tiny_model, sphere):
-    verts, ops = sphere
+def test_silence_is_valid_and_finite(tiny_model, torch_sphere):
+    verts, ops = torch_sphere
     out = tiny_model.predict(verts, torch.zeros(16000), ops)
     assert torch.isfinite(out).all()
     assert (out - verts).abs().max() < 0.05  # displacements stay small (metres)
 
 
-def test_bad_input_raises_specific_errors(tiny_model, sphere):
-    verts, ops = sphere
+def test_bad_input_raises_specific_errors(tiny_model, torch_sphere):
+    verts, ops = torch_sphere
     wav = speechlike(16000)
     with pytest.raises(MeshError, match="at least 4"):
         tiny_model.predict(verts[:3], wav, ops)
@@ -160,9 +160,9 @@ def test_bad_input_raises_specific_errors(tiny_model, sphere):
 
 
 @pytest.mark.parametrize("temporal", TEMPORAL_KINDS)
-def test_every_temporal_option_trains(temporal, sphere):
+def test_every_temporal_option_trains(temporal, torch_sphere):
     """Frozen-feature training (audio_latent_from_features + decode): the loss goes down in a few steps."""
-    verts, ops = sphere
+    verts, ops = torch_sphere
     torch.manual_seed(2)
     m = ScanTalk(tiny_config(audio_kind="mel", temporal=temporal))
     t = 8
@@ -183,8 +183,8 @@ def test_every_temporal_option_trains(temporal, sphere):
     assert min(losses[-3:]) < 0.7 * losses[0], losses
 
 
-def test_end_to_end_training_step_reaches_hubert_transformer_not_cnn(sphere):
-    verts, ops = sphere
+def test_end_to_end_training_step_reaches_hubert_transformer_not_cnn(torch_sphere):
+    verts, ops = torch_sphere
     torch.manual_seed(3)
     m = ScanTalk(tiny_config())
     randomize_last_layer(m)

@@ -7,7 +7,12 @@ import torch
 from torch import nn
 
 from scantalk.errors import ConfigError
-from scantalk.nn.temporal import TEMPORAL_KINDS, BiLSTM, build_temporal, sinusoidal_positions
+from scantalk.nn.temporal import (
+    TEMPORAL_KINDS,
+    BiLSTM,
+    build_temporal,
+    sinusoidal_positions,
+)
 
 
 @pytest.mark.parametrize("kind", TEMPORAL_KINDS)

@@ -12,7 +12,12 @@ import torch
 
 from scantalk.errors import CheckpointError
 from scantalk.nn import whisper_ct2
-from scantalk.nn.audio import AudioEncoderConfig, build_audio_encoder, extract_features, log_mel_spectrogram
+from scantalk.nn.audio import (
+    AudioEncoderConfig,
+    build_audio_encoder,
+    extract_features,
+    log_mel_spectrogram,
+)
 from scantalk.nn.whisper_ct2 import (
     ct2_to_whisper_encoder_state_dict,
     load_whisper_encoder_weights,

@@ -8,7 +8,12 @@ from pathlib import Path
 import pytest
 
 from scantalk.errors import ConfigError
-from scantalk.train.config import TrainConfig, apply_overrides, config_to_dict, load_config
+from scantalk.train.config import (
+    TrainConfig,
+    apply_overrides,
+    config_to_dict,
+    load_config,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 

@@ -10,7 +10,8 @@ from pathlib import Path
 
 import pytest
 
-from tests.train._fixtures import make_generic_dataset, tiny_train_config
+from tests.support.datasets import make_generic_dataset
+from tests.support.models import tiny_train_config
 
 REPO = Path(__file__).resolve().parents[2]
 

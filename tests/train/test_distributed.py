@@ -6,7 +6,14 @@ import pytest
 import torch
 
 from scantalk.errors import ConfigError
-from scantalk.train.distributed import DistInfo, all_reduce_mean, init_distributed, shard_indices, unwrap_model, wrap_model
+from scantalk.train.distributed import (
+    DistInfo,
+    all_reduce_mean,
+    init_distributed,
+    shard_indices,
+    unwrap_model,
+    wrap_model,
+)
 
 
 @pytest.mark.parametrize("n, world", [(10, 2), (7, 2), (9, 4), (3, 3), (1, 2)])

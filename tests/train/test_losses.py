@@ -6,7 +6,13 @@ import pytest
 import torch
 
 from scantalk.errors import ConfigError
-from scantalk.train.losses import LossWeights, lip_mse_loss, mse_loss, scantalk_loss, velocity_loss
+from scantalk.train.losses import (
+    LossWeights,
+    lip_mse_loss,
+    mse_loss,
+    scantalk_loss,
+    velocity_loss,
+)
 
 
 def _pair(T: int = 5, V: int = 7, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -14,7 +14,8 @@ from safetensors.torch import load_file
 from scantalk.errors import ConfigError
 from scantalk.train.config import config_from_dict
 from scantalk.train.trainer import Trainer, state_dict_sha256, train
-from tests.train._fixtures import make_generic_dataset, tiny_train_config
+from tests.support.datasets import make_generic_dataset
+from tests.support.models import tiny_train_config
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,7 @@ from scantalk.cli import export_cmd
 from scantalk.errors import ExportError
 from scantalk.export import write_animation
 from scantalk.export.pointcache import read_mdd
-from tests.support.animations import make_animation
-from tests.export.anim_data import talking_sphere
+from tests.support.animations import make_animation, talking_sphere
 
 
 def parse(argv):

@@ -12,11 +12,12 @@ from scantalk.cli import build_parser, main
 from scantalk.data.datasets import GenericDataset, VocasetFaceFormer
 from scantalk.data.splits import select_split
 from scantalk.evaluate import compute_metrics
-from tests.data import fixtures as fx
+from tests.support import datasets as fx
+from tests.support.meshes import synthetic_face
 
 
 def _face_dataset(root, with_mouth=True):
-    v, f, _ = fx.synthetic_face(with_mouth)
+    v, f, _ = synthetic_face(with_mouth)
     seqs = {
         "s1": {"subject": "ann", "mesh": "face", "fps": 30, "frames": 12},
         "s2": {"subject": "ann", "mesh": "face", "fps": 30, "frames": 9},
@@ -163,8 +164,6 @@ def test_evaluate_dataset_api_on_a_mixed_pool_with_a_callable_predictor(tmp_path
 
 @pytest.mark.slow
 def test_model_checkpoint_is_run_on_the_split(tmp_path, capsys):
-    pytest.importorskip("scantalk.nn.checkpoint")
-    pytest.importorskip("scantalk.geometry.cache")
     import torch
 
     from scantalk.nn.audio import AudioEncoderConfig

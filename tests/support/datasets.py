@@ -7,7 +7,6 @@ never into the repository), otherwise generated meshes with the right vertex cou
 from __future__ import annotations
 
 import json
-import os
 import pickle
 import shutil
 from pathlib import Path
@@ -15,11 +14,12 @@ from pathlib import Path
 import numpy as np
 import soundfile as sf
 
-from scantalk.geometry.io import read_mesh
-from tests.helpers import grid_mesh
-
-REPO_ROOT = Path(__file__).resolve().parents[2]
-SHARED = Path(os.environ.get("SCANTALK_SHARED", REPO_ROOT.parent / "shared"))
+from scantalk.constants import SAMPLE_RATE
+from scantalk.geometry.io import read_mesh, write_mesh
+from scantalk.geometry.mesh import Mesh
+from tests.support.audio import noisy_tone
+from tests.support.meshes import icosphere, strip_mesh, write_obj, write_ply
+from tests.support.shared import SHARED
 
 VOCASET_SUBJECTS = [
     "FaceTalk_170728_03272_TA", "FaceTalk_170904_00128_TA", "FaceTalk_170725_00137_TA",
@@ -32,40 +32,6 @@ MULTIFACE_SUBJECTS = [
     "20171024", "20180226", "20180227", "20180406", "20180418", "20180426", "20180510", "20180927",
     "20190529", "20190828", "20190521", "20181017", "20180105",
 ]
-
-
-def strip_mesh(num_vertices: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """A connected triangle mesh with exactly ``num_vertices`` vertices (rows of 50 + a partial row), metres."""
-    cols = 50
-    idx = np.arange(num_vertices)
-    r, c = idx // cols, idx % cols
-    rng = np.random.default_rng(seed)
-    v = np.stack([c * 0.004 - 0.1, r * 0.004 - 0.1, 0.01 * np.sin(c / 7.0)], 1) + rng.normal(0, 1e-4, (num_vertices, 3))
-    faces = []
-    rows = (num_vertices + cols - 1) // cols
-    for row in range(rows - 1):
-        for col in range(cols - 1):
-            a, b = row * cols + col, row * cols + col + 1
-            d, e = a + cols, b + cols
-            if e < num_vertices:
-                faces += [[a, b, e], [a, e, d]]
-            elif d < num_vertices:
-                faces += [[a, b, d]]
-    return v, np.asarray(faces, dtype=np.int64)
-
-
-def write_obj(path: Path, v: np.ndarray, f: np.ndarray) -> None:
-    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v] + [f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f]
-    path.write_text("\n".join(lines) + "\n")
-
-
-def write_ply(path: Path, v: np.ndarray, f: np.ndarray) -> None:
-    head = (
-        f"ply\nformat ascii 1.0\nelement vertex {len(v)}\nproperty float x\nproperty float y\nproperty float z\n"
-        f"element face {len(f)}\nproperty list uchar int vertex_indices\nend_header\n"
-    )
-    body = [f"{x:.9g} {y:.9g} {z:.9g}" for x, y, z in v] + [f"3 {a} {b} {c}" for a, b, c in f]
-    path.write_text(head + "\n".join(body) + "\n")
 
 
 def _real_or_generated(shared_rel: str, dest: Path, num_vertices: int, seed: int) -> None:
@@ -99,14 +65,6 @@ def _motion(template: np.ndarray, frames: int, fps: float, seed: int) -> np.ndar
     return (template[None] + amp * np.sin(2 * np.pi * 2.0 * t + 0.3)).astype(np.float32)
 
 
-def _speech(seconds: float, rate: int, seed: int, channels: int = 1) -> np.ndarray:
-    rng = np.random.default_rng(seed)
-    n = int(round(seconds * rate))
-    x = 0.3 * np.sin(2 * np.pi * 220 * np.arange(n) / rate) + 0.01 * rng.standard_normal(n)
-    x = x.astype(np.float32)
-    return np.stack([x] * channels, 1) if channels > 1 else x
-
-
 def make_vocaset_faceformer(
     root: Path, subjects: list[str], sentences: list[int], frames60: int = 12
 ) -> dict:
@@ -120,7 +78,7 @@ def make_vocaset_faceformer(
             name = f"{subj}_sentence{s:02d}"
             verts = _motion(templates[subj], frames60, 60.0, 10 * k + s)
             np.save(root / "vertices_npy" / f"{name}.npy", verts.reshape(frames60, -1).astype(np.float64))
-            sf.write(root / "wav" / f"{name}.wav", _speech(frames60 / 60.0, 22050, s), 22050)
+            sf.write(root / "wav" / f"{name}.wav", noisy_tone(frames60 / 60.0, 22050, s), 22050)
     with open(root / "templates.pkl", "wb") as fh:
         pickle.dump(templates, fh, protocol=2)
     flame_mesh(root)
@@ -143,7 +101,7 @@ def make_vocaset_official(root: Path, subjects: list[str], sentences: list[int],
             frames = {f + 1: row + f for f in range(frames60)}
             index[subj][sent] = dict(reversed(list(frames.items())))
             row += frames60
-            pcm = (_speech(frames60 / 60.0, 22000, s) * 32767).astype(np.int16)
+            pcm = (noisy_tone(frames60 / 60.0, 22000, s) * 32767).astype(np.int16)
             audio[subj][sent] = {"audio": pcm, "sample_rate": 22000}
     np.save(root / "data_verts.npy", np.concatenate(chunks).astype(np.float32))
     for name, obj in (("templates.pkl", templates), ("subj_seq_to_idx.pkl", index), ("raw_audio_fixed.pkl", audio)):
@@ -167,7 +125,7 @@ def make_biwi6(root: Path, subjects: list[str], sequences: list[str], frames: in
         for j, seq in enumerate(sequences):
             name = f"{subj}_{seq}"
             np.save(root / "vertices" / f"{name}.npy", _motion(tmpl, frames, 25.0, k * 31 + j).reshape(frames, -1))
-            sf.write(root / "wav" / f"{name}.wav", _speech(frames / 25.0, 44100, j, channels=2), 44100)
+            sf.write(root / "wav" / f"{name}.wav", noisy_tone(frames / 25.0, 44100, j, channels=2), 44100)
 
 
 def make_multiface(root: Path, subjects: list[str], sequences: list[str], frames: int = 9) -> None:
@@ -181,7 +139,7 @@ def make_multiface(root: Path, subjects: list[str], sequences: list[str], frames
         for j, seq in enumerate(sequences):
             name = f"{subj}_{seq}"
             np.save(root / "vertices" / f"{name}.npy", _motion(tmpl, frames, 30.0, k * 17 + j).reshape(frames, -1))
-            sf.write(root / "wav" / f"{name}.wav", _speech(frames / 30.0, 48000, j), 48000)
+            sf.write(root / "wav" / f"{name}.wav", noisy_tone(frames / 30.0, 48000, j), 48000)
 
 
 def make_generic(
@@ -218,23 +176,70 @@ def make_generic(
                      "vertices": "vertices.npy", "topology": spec["mesh"]})
         (d / "meta.json").write_text(json.dumps(meta))
         np.save(d / "vertices.npy", _motion(verts_of[spec["mesh"]], frames, fps, j))
-        sf.write(d / "audio.wav", _speech(frames / fps, 16000, j), 16000)
+        sf.write(d / "audio.wav", noisy_tone(frames / fps, 16000, j), 16000)
 
 
-def synthetic_face(with_mouth: bool) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """A VOCA-frame face-like height field (nose bump, lip bumps) with an optional mouth slit; lips indices."""
-    n = 61
-    xs = np.linspace(-0.08, 0.08, n)
-    ys = np.linspace(-0.1, 0.08, n)
-    gx, gy = np.meshgrid(xs, ys)
-    z = 0.03 * np.exp(-(gx**2 + (gy + 0.0) ** 2) / (2 * 0.012**2))  # nose at y = 0
-    z += 0.012 * np.exp(-(gx**2 / (2 * 0.02**2) + (gy + 0.035) ** 2 / (2 * 0.005**2)))  # upper lip
-    z += 0.012 * np.exp(-(gx**2 / (2 * 0.02**2) + (gy + 0.055) ** 2 / (2 * 0.005**2)))  # lower lip
-    z += 0.02 * np.exp(-(gx**2 / (2 * 0.01**2) + (gy + 0.09) ** 2 / (2 * 0.008**2))) * 0.3  # chin
-    v = np.stack([gx.ravel(), gy.ravel(), z.ravel()], 1)
-    _, f = grid_mesh(n)
-    if with_mouth:
-        slit = (np.abs(v[:, 0]) < 0.022) & (np.abs(v[:, 1] + 0.045) < 0.002)
-        f = f[~np.any(slit[f], axis=1)]
-    truth = np.flatnonzero((np.abs(v[:, 0]) < 0.03) & (v[:, 1] > -0.065) & (v[:, 1] < -0.025))
-    return v, f, truth
+GENERIC_FPS = 25
+
+
+def _envelope(rng: np.random.Generator, seconds: float) -> tuple[np.ndarray, np.ndarray]:
+    """(N,) audio at 16 kHz and (T,) per-frame envelope in [0, 1]."""
+    n = int(seconds * SAMPLE_RATE)
+    t = np.arange(n) / SAMPLE_RATE
+    knots = rng.uniform(0.0, 1.0, size=int(seconds * 8) + 2)
+    env = np.interp(t, np.linspace(0, seconds, len(knots)), knots)
+    f0 = rng.uniform(120, 220)
+    audio = 0.5 * env * np.sin(2 * np.pi * f0 * t) + 0.2 * env * np.sin(2 * np.pi * 3 * f0 * t)
+    audio += 0.003 * rng.standard_normal(n)
+    frames = int(seconds * GENERIC_FPS)
+    frame_env = np.interp((np.arange(frames) + 0.5) / GENERIC_FPS, t, env)
+    return audio.astype(np.float32), frame_env
+
+
+def make_generic_dataset(
+    root: Path,
+    *,
+    subjects: tuple[str, ...] = ("A", "B"),
+    train_per_subject: int = 3,
+    val_per_subject: int = 1,
+    test_per_subject: int = 1,
+    seed: int = 0,
+    subdivisions: int = 2,
+) -> dict[str, object]:
+    """Write the dataset under ``root``; returns the names per split and the mask files."""
+    rng = np.random.default_rng(seed)
+    (root / "meshes").mkdir(parents=True, exist_ok=True)
+    base_v, faces = icosphere(subdivisions, 0.1)
+    lip = np.nonzero(base_v[:, 1] < -0.06)[0].astype(np.int64)
+    upper = np.nonzero(base_v[:, 1] > 0.05)[0].astype(np.int64)
+    np.save(root / "lip_mask.npy", lip)
+    np.save(root / "upper_mask.npy", upper)
+    weight = np.clip((-base_v[:, 1] - 0.03) / 0.07, 0.0, 1.0)  # (V,) jaw weight
+    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    for s_i, subject in enumerate(subjects):
+        scale = np.array([1.0 + 0.05 * s_i, 1.0 - 0.03 * s_i, 1.0])
+        neutral = base_v * scale
+        mesh_rel = f"meshes/{subject}.ply"
+        write_mesh(root / mesh_rel, Mesh(neutral, faces))
+        counts = {"train": train_per_subject, "val": val_per_subject, "test": test_per_subject}
+        k = 0
+        for split, count in counts.items():
+            for _ in range(count):
+                name = f"{subject}_s{k:02d}"
+                k += 1
+                seconds = float(rng.uniform(0.4, 0.7))
+                audio, env = _envelope(rng, seconds)
+                disp = np.zeros((len(env), len(neutral), 3))
+                disp[:, :, 1] = -0.01 * env[:, None] * weight[None, :]
+                verts = (neutral[None] + disp).astype(np.float32)
+                d = root / "sequences" / name
+                d.mkdir(parents=True, exist_ok=True)
+                np.save(d / "vertices.npy", verts)
+                sf.write(d / "audio.wav", audio, SAMPLE_RATE)
+                meta = {"subject": subject, "neutral": mesh_rel, "fps": GENERIC_FPS, "audio": "audio.wav",
+                        "vertices": "vertices.npy", "topology": "sphere162"}
+                (d / "meta.json").write_text(json.dumps(meta))
+                splits[split].append(name)
+    desc = {"format": "scantalk-generic", "version": 1, "name": "tiny", "splits": splits}
+    (root / "dataset.json").write_text(json.dumps(desc))
+    return {"splits": splits, "lip_mask": root / "lip_mask.npy", "upper_mask": root / "upper_mask.npy"}

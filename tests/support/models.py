@@ -1,17 +1,18 @@
-"""Small operators, configs and models for the nn tests (no ../shared needed)."""
+"""Small operators, configs and models (nn, trainer tests); no ../shared needed."""
 
 from __future__ import annotations
 
 import functools
+from pathlib import Path
 
 import numpy as np
 import torch
 
 from scantalk.geometry.operators import compute_operators
-from scantalk.nn.audio import AudioEncoderConfig
+from scantalk.nn.audio import AudioEncoderConfig, cnn_output_length
 from scantalk.nn.diffusion_net import TorchOperators
 from scantalk.nn.scantalk import ScanTalkConfig
-from tests.helpers import icosphere
+from tests.support.meshes import icosphere
 
 #: a tiny HuBERT (random weights): 2 layers of 32, 16-channel CNN with the standard kernels/strides
 TINY_HUBERT = {
@@ -62,9 +63,27 @@ def randomize_last_layer(model, scale: float = 1e-2, seed: int = 0) -> None:
             t.copy_(torch.exp(torch.empty(t.shape).uniform_(np.log(1e-4), np.log(1e-2), generator=g)))
 
 
-def speechlike(num_samples: int, seed: int = 0) -> torch.Tensor:
-    """(N,) float32 amplitude-modulated noise at 16 kHz (a stand-in for speech)."""
-    g = torch.Generator().manual_seed(seed)
-    t = torch.arange(num_samples) / 16000.0
-    env = 0.5 * (1 + torch.sin(2 * np.pi * 3.0 * t))
-    return (0.3 * env * torch.randn(num_samples, generator=g)).float()
+def reference_num_frames(num_samples: int, fps: float) -> int:
+    """The published ScanTalk ``predict`` frame count, int(n50 / 50 * fps), to reproduce its golden vectors.
+
+    scantalk itself uses one rule, :func:`scantalk.frames.num_frames` (round(seconds * fps)).
+    """
+    return int(cnn_output_length(num_samples) / 50.0 * fps)
+
+
+def tiny_model_config() -> dict[str, object]:
+    """A tiny random-init ScanTalk (mel encoder, width 8): trains in well under a second per epoch."""
+    return {"latent": 8, "width": 8, "n_block": 2, "mlp_hidden": [8, 8], "k_eig": 16, "temporal_layers": 1,
+            "audio": {"kind": "mel", "mel_dim": 16}}
+
+
+def tiny_train_config(root: Path, info: dict[str, object], **train: object) -> dict[str, object]:
+    """A config dict for the tiny dataset at ``root`` (``train`` entries override ``[train]``)."""
+    return {
+        "model": tiny_model_config(),
+        "data": {"datasets": [{"kind": "generic", "root": str(root), "lip_mask": str(info["lip_mask"]),
+                               "upper_mask": str(info["upper_mask"])}]},
+        "optim": {"lr": 3e-3},
+        "loss": {"mse": 1.0, "lip": 1.0, "velocity": 1.0},
+        "train": {"epochs": 2, "progress": False, "seed": 3, **train},
+    }
