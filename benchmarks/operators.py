@@ -13,16 +13,20 @@ peak RSS (``os.wait4`` -> ``ru_maxrss``) is that case's own:
 * ``ours_s``: ``scantalk.geometry.operators.compute_operators`` cold (no cache), best of 5 runs
   up to 10k vertices, 3 up to 30k, 1 above; after a warm-up on a tiny mesh so that imports are
   excluded. ``ours_cpu_s`` is the mean CPU time per run (robust to other load on the machine).
+  The baseline gets exactly the same treatment (its own warm-up on the tiny mesh, the same
+  number of runs, best wall time, mean CPU time).
 * ``cache_hit_s``: median of 5 ``OperatorCache.get`` hits on the entry written by that run.
 * ``baseline_s``: the same operators computed the way the reference does (potpourri3d cotan
   Laplacian and vertex areas, per-vertex Python loop for the gradients, ``eigsh(L + 1e-8 I, k,
-  M, sigma=1e-8)`` with its retry loop), best of 2 up to 10k vertices, skipped (null) above
-  ``--baseline-max-v`` vertices.
+  M, sigma=1e-8)`` with its retry loop), skipped (null) above ``--baseline-max-v`` vertices.
 * ``peak_rss_mb``: peak RSS of the ``ours`` worker (mesh + compute + cache); ``rss_before_mb``
   is its RSS just before the cold compute, so ``peak - before`` is the operator's own memory.
 
 JSON: ``{"cases": [{"mesh", "vertices", "ours_s", "baseline_s", "cache_hit_s", "peak_rss_mb",
 ...}, ...], "machine": {...}}``.
+
+``--report JSON`` prints the README's operators section (table and targets, met or missed as the
+numbers say) from a saved run; the README's table is that output.
 """
 
 from __future__ import annotations
@@ -60,6 +64,17 @@ CASES: dict[str, tuple[str, int, str]] = {
 }
 QUICK = ("sfm_reference_845", "FLAME_sample", "BIWI_23k")
 K_EIG = 128
+
+#: the README's targets: FLAME cold (s), speed-up over the baseline, cache hit (s), the 134k statue cold (s)
+TARGET_FLAME_S = 0.5
+TARGET_SPEEDUP = 3.0
+TARGET_CACHE_S = 0.05
+TARGET_134K_S = 30.0
+
+
+def repeats_for(num_vertices: int) -> int:
+    """Runs per measurement (best wall time is kept), the same for ours and the baseline."""
+    return 5 if num_vertices <= 10_000 else (3 if num_vertices <= 30_000 else 1)
 
 
 # ------------------------------------------------------------------------------------ meshes
@@ -189,15 +204,20 @@ def worker(name: str, variant: str) -> dict[str, Any]:
 
     v, f, label = load_case(name)
     method = CASES[name][2]
-    # warm-up (imports, lazy library loading) on a tiny mesh
+    # warm-up (imports, lazy library loading) on a tiny mesh, with the variant that is measured
     import trimesh
 
     tiny = trimesh.creation.icosphere(subdivisions=2, radius=0.1)
-    compute_operators(np.asarray(tiny.vertices), np.asarray(tiny.faces), 16)
+    tv, tf = np.asarray(tiny.vertices, dtype=np.float64), np.asarray(tiny.faces, dtype=np.int64)
+    if variant == "ours":
+        compute_operators(tv, tf, 16)
+    else:
+        reference_operators(tv, tf, k=16)
     out: dict[str, Any] = {"mesh": name, "source": label, "vertices": int(v.shape[0]), "faces": int(f.shape[0])}
+    repeats = repeats_for(int(v.shape[0]))
+    out["repeats"] = repeats
     if variant == "ours":
         out["rss_before_mb"] = round(rss_mb(), 1)
-        repeats = 5 if v.shape[0] <= 10_000 else (3 if v.shape[0] <= 30_000 else 1)
         cpu0 = time.process_time()
         best, runs, ops = best_of(lambda: compute_operators(v, f, K_EIG, method=method), repeats)
         out["ours_cpu_s"] = (time.process_time() - cpu0) / repeats
@@ -220,7 +240,6 @@ def worker(name: str, variant: str) -> dict[str, Any]:
             out["cache_hit_s"] = sorted(hits)[len(hits) // 2]
             out["cache_entry_mb"] = round(os.path.getsize(entry) / 2**20, 2)
     else:
-        repeats = 2 if v.shape[0] <= 10_000 else 1
         cpu0 = time.process_time()
         out["baseline_s"], out["baseline_runs_s"], ref = best_of(lambda: reference_operators(v, f), repeats)
         out["baseline_cpu_s"] = (time.process_time() - cpu0) / repeats
@@ -240,6 +259,56 @@ def worker(name: str, variant: str) -> dict[str, Any]:
     return out
 
 
+# ------------------------------------------------------------------------------------- report
+
+LABELS = {"sfm_reference_845": "SFM reference", "FLAME_sample": "FLAME_sample", "BIWI_23k": "BIWI (full)",
+          "head_scan_47k": "raw head scan", "igea_statue_134k": "Igea statue"}
+
+
+def _verdict(ok: bool) -> str:
+    return "met" if ok else "missed"
+
+
+def report(result: dict[str, Any]) -> str:
+    """The README's operators table and target verdicts, from a saved ``--json`` result."""
+    rows = {c["mesh"]: c for c in result["cases"]}
+    lines = [
+        "| mesh | V | ours s (CPU s) | baseline s (CPU s) | speed-up wall / CPU | cache hit | peak RSS |",
+        "|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, c in rows.items():
+        base = (f"{c['baseline_s']:.3g} ({c['baseline_cpu_s']:.3g})" if c.get("baseline_s") else "not run")
+        speed = f"{c['speedup']:.1f}x / {c['cpu_speedup']:.1f}x" if c.get("speedup") else "-"
+        lines.append(
+            f"| {LABELS.get(name, name)} | {c['vertices']:,} | {c['ours_s']:.3g} ({c['ours_cpu_s']:.3g}) | {base} | "
+            f"{speed} | {c['cache_hit_s'] * 1e3:.0f} ms | {c['peak_rss_mb']:,.0f} MB |"
+        )
+    targets = []
+    if "FLAME_sample" in rows:
+        c = rows["FLAME_sample"]
+        targets.append(f"FLAME under {TARGET_FLAME_S} s cold: {_verdict(c['ours_s'] < TARGET_FLAME_S)} "
+                       f"({c['ours_s']:.2f} s wall, {c['ours_cpu_s']:.2f} s CPU)")
+    speeds = [(c["speedup"], c["cpu_speedup"]) for c in rows.values() if c.get("speedup")]
+    if speeds:
+        lo = min(w for w, _ in speeds)
+        targets.append(f"at least {TARGET_SPEEDUP:g}x the baseline on every mesh: {_verdict(lo >= TARGET_SPEEDUP)} "
+                       f"(wall {lo:.1f}x-{max(w for w, _ in speeds):.1f}x, CPU "
+                       f"{min(c for _, c in speeds):.1f}x-{max(c for _, c in speeds):.1f}x)")
+    hits = [c["cache_hit_s"] for c in rows.values()]
+    if hits:
+        targets.append(f"under {TARGET_CACHE_S * 1e3:.0f} ms from cache: {_verdict(max(hits) < TARGET_CACHE_S)} "
+                       f"(up to {max(hits) * 1e3:.0f} ms)")
+    if "igea_statue_134k" in rows:
+        c = rows["igea_statue_134k"]
+        targets.append(f"134k under {TARGET_134K_S:g} s: {_verdict(c['ours_s'] < TARGET_134K_S)} "
+                       f"({c['ours_s']:.1f} s wall, {c['ours_cpu_s']:.1f} s CPU)")
+    load = result.get("machine", {})
+    lines += ["", "Targets (wall time decides): " + "; ".join(targets) + ".",
+              f"Load average {load.get('load_average_at_start', ['?'])[0]} at the start, "
+              f"{load.get('load_average_at_end', ['?'])[0]} at the end (1 min; {load.get('cpu_count')} cores)."]
+    return "\n".join(lines)
+
+
 # ------------------------------------------------------------------------------------- parent
 
 
@@ -251,7 +320,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline-max-v", type=int, default=60_000, help="skip the baseline above this V")
     ap.add_argument("--cases", nargs="*", choices=sorted(CASES), help="run only these cases")
     ap.add_argument("--worker", nargs=2, metavar=("CASE", "VARIANT"), help=argparse.SUPPRESS)
+    ap.add_argument("--report", type=Path, metavar="JSON", help="print the README section of a saved run and exit")
     args = ap.parse_args(argv)
+
+    if args.report:
+        print(report(json.loads(args.report.read_text())))
+        return 0
+    load_at_start = list(os.getloadavg())
 
     if args.worker:
         print(json.dumps(worker(args.worker[0], args.worker[1])), flush=True)
@@ -318,6 +393,7 @@ def main(argv: list[str] | None = None) -> int:
             "python": platform.python_version(),
             "platform": platform.platform(),
             "cpu_count": os.cpu_count(),
+            "load_average_at_start": load_at_start,
             "load_average_at_end": list(os.getloadavg()),
         },
     }

@@ -11,10 +11,12 @@ model is timed, in a fresh subprocess per measurement so that the peak RSS belon
 configuration alone, with
 
 * ``sparse``: our decoder (sparse gradient operators, frames folded into the channels), and
-* ``dense``: the published approach, the SAME network with the gradient operators as dense
-  (V, V) matrices (the published decoder densifies them for every frame: its memory is at
-  least that of one dense copy, which is what is measured here; the published code's per-frame
-  copies add ``T * 2 * V^2 * 4`` bytes on top, reported as ``published_dense_extra_gb``).
+* ``dense``: OUR network with the gradient operators as dense (V, V) matrices ("our network with
+  dense gradients"). It is a LOWER BOUND on the published implementation's cost, not that
+  implementation: the published decoder densifies the operators for every frame (its memory is at
+  least that of one dense copy, which is what is measured here, and its per-frame copies add
+  ``T * 2 * V^2 * 4`` bytes on top, reported as ``published_dense_extra_gb``), and it runs its
+  frames one at a time. Both variants get the same warm-up step and the same timed steps.
 
 The step time then gives the expected wall time of the paper's 200-epoch multi-dataset run
 (one sequence per step) from the paper's dataset sizes (Sec. 4.1) and the ScanTalk split:
@@ -29,6 +31,8 @@ The step time then gives the expected wall time of the paper's 200-epoch multi-d
 Total: 1170 training steps per epoch (+ 260 validation forwards), 234,000 steps in 200 epochs.
 Measured frames are scaled linearly to the datasets' lengths (the cost per frame is constant
 in T, docs/reference.md); the audio encoder's cost is scaled the same way.
+
+``--report JSON`` prints the README's training section (table and estimate) from a saved run.
 """
 
 from __future__ import annotations
@@ -103,7 +107,7 @@ def worker(args: argparse.Namespace) -> dict:
     from scantalk.nn.diffusion_net import TorchOperators
     from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
     from scantalk.train.losses import mse_loss
-    from scantalk.train.trainer import StepModule
+    from scantalk.train.step import StepModule
 
     torch.manual_seed(0)
     device = torch.device(args.device)
@@ -265,6 +269,40 @@ def _estimate(results: list[dict]) -> dict:
     return out
 
 
+def report(doc: dict) -> str:
+    """The README's training table and 200-epoch estimate, from a saved ``--json`` result."""
+    rows: dict[str, dict[str, dict]] = {}
+    for r in doc["results"]:
+        if "step_s" in r:
+            rows.setdefault(r["topology"], {})[r["method"]] = r
+    lines = [
+        "| topology | V | ours s/step | peak RSS | our network, dense gradients s/step (lower bound on the published) | peak RSS |",
+        "|---|---:|---:|---:|---:|---:|",
+    ]
+    for name, m in rows.items():
+        s, d = m.get("sparse"), m.get("dense")
+        cells = [f"{s['step_s']:.2f}", f"{s['peak_rss_mb'] / 1024:.1f} GB"] if s else ["-", "-"]
+        cells += [f"{d['step_s']:.2f}", f"{d['peak_rss_mb'] / 1024:.1f} GB"] if d else ["-", "-"]
+        v = (s or d)["vertices"]
+        lines.append(f"| {name} | {v:,} | " + " | ".join(cells) + " |")
+    est = doc.get("estimate_200_epochs", {})
+    machine = doc.get("machine", {})
+    lines.append("")
+    if "sparse" in est:
+        e = est["sparse"]
+        text = (f"The paper's 200-epoch multi-dataset run is {e['run_200_epochs_pflop']:.1f} PFLOP with our decoder "
+                f"(at least {e['gpu_floor_200_epochs_h']:.1f} h on one GPU at a sustained "
+                f"{e['gpu_floor_assumed_tflops']:.0f} TFLOP/s: a FLOP-count floor, not a GPU measurement)")
+        if "dense" in est:
+            text += (f", against {est['dense']['run_200_epochs_pflop']:.0f} PFLOP for our network with dense gradients "
+                     f"(itself a lower bound on the published code)")
+        lines.append(text + ".")
+    lines.append(f"{doc['encoder']} encoder, {doc['frames']} frames, {doc['steps']} timed step(s) after one warm-up "
+                 f"step for both variants; load average {machine.get('load_average_at_start', ['?'])[0]} at the "
+                 f"start, {machine.get('load_average_at_end', ['?'])[0]} at the end.")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--json", type=Path, default=None, help="write the results as JSON to this file")
@@ -281,7 +319,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--topology", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--method", default="sparse", help=argparse.SUPPRESS)
+    ap.add_argument("--report", type=Path, metavar="JSON", help="print the README section of a saved run and exit")
     args = ap.parse_args(argv)
+    if args.report:
+        print(report(json.loads(args.report.read_text())))
+        return 0
     frames = args.frames or (8 if args.quick else 32)
     steps = args.steps or (1 if args.quick else 2)
     encoder = args.encoder or ("mel" if args.quick else "hubert")
@@ -289,6 +331,7 @@ def main(argv: list[str] | None = None) -> int:
         args.frames, args.steps, args.encoder = frames, steps, encoder
         print(json.dumps(worker(args)))
         return 0
+    load_at_start = list(os.getloadavg())
     results = []
     for name in args.topologies.split(","):
         if name not in TOPOLOGIES:
@@ -314,7 +357,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{method}: one multi-dataset epoch ~ {e['epoch_s'] / 60:.1f} min, 200 epochs ~ {e['run_200_epochs_h']:.1f} h "
               f"on this machine ({args.device}); {e['run_200_epochs_pflop']:.1f} PFLOP in all, i.e. at least "
               f"{e['gpu_floor_200_epochs_h']:.1f} h on a GPU sustaining {e['gpu_floor_assumed_tflops']:.0f} TFLOP/s")
-    doc = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version()},
+    doc = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+                       "load_average_at_start": load_at_start, "load_average_at_end": list(os.getloadavg())},
            "frames": frames, "steps": steps, "encoder": encoder, "device": args.device,
            "results": results, "estimate_200_epochs": est,
            "dataset_sizes": {k: {"fps": v[2], "seconds": v[3], "train_sequences": v[4]} for k, v in TOPOLOGIES.items()}}
