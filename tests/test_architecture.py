@@ -1,9 +1,9 @@
 """The shape of the code, checked from the imports themselves (parsed with ``ast``, nothing imported).
 
 * no import cycle among scantalk modules (function-level imports included: they hide the graph);
-* no import against the layer order (``docs/interfaces.md``): geometry <- nn <- (data, train, evaluate)
-  <- pipeline <- (cli, serve, integrations), with ``export`` a leaf that imports only geometry and the
-  base modules (animation, atomic, errors, constants);
+* no import against the layer order (``docs/interfaces.md``): geometry <- nn <- (data <- evaluate <- train)
+  <- pipeline <- (batch, stream) <- (serve, integrations) <- cli, with ``export`` a leaf that imports only
+  geometry and the base modules (animation, atomic, errors, constants, ...);
 * no module over :data:`MAX_LINES` lines unless :data:`LONG_MODULES` states why.
 """
 
@@ -21,22 +21,24 @@ PACKAGE = "scantalk"
 #: modules every layer may import (no scantalk imports of their own beyond each other)
 BASE = {
     "scantalk._version", "scantalk.constants", "scantalk.errors", "scantalk.atomic", "scantalk.safe_pickle",
-    "scantalk.frames", "scantalk.animation", "scantalk.assets",
+    "scantalk.frames", "scantalk.animation", "scantalk.assets", "scantalk.runtime", "scantalk.cost",
 }
 
 #: layer of each top-level part; a module may import its own part, the base and parts of a LOWER rank
-LAYERS: dict[str, int] = {
+LAYERS: dict[str, float] = {
     "geometry": 1,
     "nn": 2,
     "data": 3,
     "evaluate": 4,
     "train": 5,
     "pipeline": 6,
-    "cli": 7,
+    "batch": 6.5,  # batch and stream run the pipeline
+    "stream": 6.5,
     "serve": 7,
     "integrations": 7,
-    "": 8,  # the package face, scantalk/__init__.py
-    "__main__": 8,  # python -m scantalk
+    "cli": 8,  # the command line starts everything, `scantalk serve` included
+    "": 9,  # the package face, scantalk/__init__.py
+    "__main__": 9,  # python -m scantalk
 }
 #: export is a leaf beside the others: it imports only these (and itself); the pipeline and above use it
 EXPORT_MAY_IMPORT = {"geometry"}
@@ -46,9 +48,6 @@ EXCEPTIONS: dict[tuple[str, str], str] = {
     ("scantalk.animation", "scantalk.export"):
         "Animation.save() is a convenience over export.write_animation; imported when called, so the record "
         "itself (and every layer that uses it) does not load the exporters",
-    ("scantalk.nn.audio_encoders.hf", "scantalk.nn.audio"):
-        "the known nn/audio <-> audio_encoders cycle, removed by the nn/audio/ package (issue 13, landing "
-        "separately): delete this entry when it lands",
 }
 
 #: lines above which a module must say why it is long

@@ -16,7 +16,6 @@ import logging
 from pathlib import Path
 
 from scantalk.errors import ConfigError, ScanTalkError
-from scantalk.train.config import load_config
 
 __all__ = ["add_parser", "run"]
 
@@ -93,7 +92,7 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the training; returns 0 on success."""
-    # torch: imported when the command runs, so `scantalk --help` stays fast
+    from scantalk.train.config import load_config
     from scantalk.train.trainer import train
 
     if args.quiet:
