@@ -164,9 +164,10 @@ def test_bad_input(tmp_path, procedural_case):
         solve_blendshapes(bad, rig, FPS)
     with pytest.raises(ExportError, match="no shapes"):
         BlendshapeRig((), rig.neutral, np.zeros((0, *rig.neutral.shape)))
+    from scantalk.animation import Animation
     from scantalk.export.gltf import write_gltf
 
-    plain = write_gltf(tmp_path / "plain.glb", verts[:1], rig.faces, FPS).path  # no targets
+    plain = write_gltf(tmp_path / "plain.glb", Animation(verts[:1], rig.faces, FPS)).path  # no targets
     with pytest.raises(ExportError, match="no mesh with morph targets"):
         read_gltf_rig(plain)
 

@@ -21,6 +21,7 @@ import pytest
 
 from scantalk.data.synthetic.head import procedural_head
 from scantalk.export import read_gltf_animation, read_npz, write_animation
+from tests.support.animations import make_animation
 
 pytestmark = pytest.mark.blender
 
@@ -42,7 +43,7 @@ def animation(tmp_path_factory):
     disp = disp + 0.002 * np.sin(2 * np.pi * 2 * t + 20 * v0[..., 0:1])
     verts = (v0 + disp).astype(np.float32)
     root = tmp_path_factory.mktemp("blender_exports")
-    write_animation(root / "ref.npz", verts, head.faces, FPS)
+    write_animation(root / "ref.npz", make_animation(verts, head.faces, FPS))
     ref = read_npz(root / "ref.npz")
     return root, ref
 
@@ -71,7 +72,7 @@ def _mesh_cache_object(bpy, ref, path, cache_format):
 
 def test_pc2_through_mesh_cache_modifier(bpy, animation):
     root, ref = animation
-    path = write_animation(root / "a.pc2", ref.vertices, ref.faces, FPS, overwrite=True).path
+    path = write_animation(root / "a.pc2", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
     obj, mod = _mesh_cache_object(bpy, ref, path, "PC2")
     mod.frame_start = 1.0  # scene frame 1 plays the cache's first sample
     for f in FRAMES:
@@ -86,7 +87,7 @@ def test_mdd_through_mesh_cache_modifier_in_seconds(bpy, animation, scene_fps):
     """MDD stores per-frame times: read in TIME mode they must land on the right scene frames at
     any scene fps (at twice our fps, scene frame 2f + 1 shows our frame f)."""
     root, ref = animation
-    path = write_animation(root / "a.mdd", ref.vertices, ref.faces, FPS, overwrite=True).path
+    path = write_animation(root / "a.mdd", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
     bpy.context.scene.render.fps = scene_fps
     obj, mod = _mesh_cache_object(bpy, ref, path, "MDD")
     mod.time_mode = "TIME"
@@ -100,7 +101,7 @@ def test_mdd_through_mesh_cache_modifier_in_seconds(bpy, animation, scene_fps):
 @pytest.mark.parametrize("ext", [".glb", ".gltf"])
 def test_gltf_through_blender_importer(bpy, animation, ext):
     root, ref = animation
-    res = write_animation(root / f"a{ext}", ref.vertices, ref.faces, FPS, overwrite=True)
+    res = write_animation(root / f"a{ext}", make_animation(ref.vertices, ref.faces, FPS), overwrite=True)
     tol = res.info["error_bound"] + 1e-6
     bpy.context.scene.render.fps = int(FPS)  # the importer maps seconds to frames at this fps
     assert bpy.ops.import_scene.gltf(filepath=str(res.path)) == {"FINISHED"}
@@ -120,7 +121,7 @@ def test_gltf_through_blender_importer(bpy, animation, ext):
 
 def test_usd_through_blender_importer(bpy, animation):
     root, ref = animation
-    path = write_animation(root / "a.usdc", ref.vertices, ref.faces, FPS, overwrite=True).path
+    path = write_animation(root / "a.usdc", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
     assert bpy.ops.wm.usd_import(filepath=str(path)) == {"FINISHED"}
     (obj,) = _mesh_objects(bpy)
     scene = bpy.context.scene
@@ -130,7 +131,9 @@ def test_usd_through_blender_importer(bpy, animation):
     for f in FRAMES:
         got = _world(bpy, obj, f)
         np.testing.assert_allclose(got, ref.vertices[f] @ Y_UP_TO_Z_UP.T, atol=EXACT)
-    from pxr import Usd  # fps is stage metadata, which Blender's importer does not apply
+    from pxr import (
+        Usd,  # fps is stage metadata, which Blender's importer does not apply
+    )
 
     assert Usd.Stage.Open(str(path)).GetTimeCodesPerSecond() == FPS
 
@@ -138,8 +141,7 @@ def test_usd_through_blender_importer(bpy, animation):
 @pytest.mark.parametrize("fmt", ["obj", "ply"])
 def test_mesh_sequence_through_blender_importers(bpy, animation, fmt):
     root, ref = animation
-    res = write_animation(root / f"seq_{fmt}", ref.vertices, ref.faces, FPS, format=fmt,
-                          overwrite=True)
+    res = write_animation(root / f"seq_{fmt}", make_animation(ref.vertices, ref.faces, FPS), format=fmt, overwrite=True)
     meta = json.loads((res.path / "sequence.json").read_text())
     frames = sorted(res.path.glob(f"*.{fmt}"))
     assert len(frames) == T and float(meta["fps"]) == FPS
@@ -159,7 +161,7 @@ def test_mesh_sequence_through_blender_importers(bpy, animation, fmt):
 def test_gltf_exported_by_blender_reads_back(bpy, animation):
     """Import our GLB, export it again with Blender's glTF exporter, re-read with our reader."""
     root, ref = animation
-    res = write_animation(root / "in.glb", ref.vertices, ref.faces, FPS, overwrite=True)
+    res = write_animation(root / "in.glb", make_animation(ref.vertices, ref.faces, FPS), overwrite=True)
     tol = res.info["error_bound"] + 1e-5
     bpy.context.scene.render.fps = int(FPS)
     bpy.ops.import_scene.gltf(filepath=str(res.path))

@@ -52,7 +52,7 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         Cancelled: when ``progress`` raises it.
     """
     from scantalk.errors import ConfigError
-    from scantalk.export._common import AudioInput, write_wav
+    from scantalk.export._common import write_wav
     from scantalk.geometry.mesh import Mesh
 
     try:
@@ -86,7 +86,7 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         result["audio_file"] = str(Path(audio_path).resolve())
     else:
         wav = out_dir / f"{name}_speech.wav"
-        write_wav(wav, AudioInput(None, anim.audio, anim.sample_rate))
+        write_wav(wav, anim)
         result["audio_file"] = str(wav)
     if apply_as == "MESH_CACHE":
         from scantalk.export.pointcache import write_pc2
