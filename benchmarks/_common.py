@@ -160,3 +160,19 @@ def format_table(rows: list[dict[str, Any]], columns: list[tuple[str, str, str]]
     lines = [fmt(head), fmt(["-" * w for w in widths])]
     lines += [fmt(r) for r in body]
     return "\n".join(lines)
+
+
+def update_readme(name: str, text: str, readme: Path | None = None) -> Path:
+    """Replace what lies between ``<!-- NAME:start -->`` and ``<!-- NAME:end -->`` in the README with ``text``.
+
+    The README's benchmark tables are this output (generated from the committed JSON), never typed by hand.
+    """
+    path = readme or Path(__file__).resolve().parents[1] / "README.md"
+    start, end = f"<!-- {name}:start -->", f"<!-- {name}:end -->"
+    doc = path.read_text(encoding="utf-8")
+    if start not in doc or end not in doc:
+        raise SystemExit(f"{path}: no {start} ... {end} markers")
+    a = doc.index(start) + len(start)
+    b = doc.index(end)
+    path.write_text(doc[:a] + "\n" + text.strip() + "\n" + doc[b:], encoding="utf-8")
+    return path

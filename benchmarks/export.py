@@ -81,8 +81,9 @@ def report(result: dict) -> str:
         lines.append(f"| {label} | {r['seconds']:.3g} s ({r.get('runs', 1)}) | {r['bytes'] / 1e6:.1f} MB | "
                      f"{'; '.join(notes)} |")
     load = result.get("load_average", {})
+    start, end = load.get("start", [float("nan")])[0], load.get("end", [float("nan")])[0]
     lines += ["", f"{result['frames']} frames of the {result['vertices']:,}-vertex {result['mesh']}; load average "
-              f"{load.get('start', ['?'])[0]} at the start, {load.get('end', ['?'])[0]} at the end."]
+              f"{start:.1f} at the start, {end:.1f} at the end ({load.get('cpus')} cores)."]
     return "\n".join(lines)
 
 
@@ -94,9 +95,16 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="timed runs per format (best kept; videos: 1)")
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument("--report", type=Path, metavar="JSON", help="print the README table of a saved run and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args()
     if args.report:
-        print(report(json.loads(args.report.read_text())))
+        text = report(json.loads(args.report.read_text()))
+        print(text)
+        if args.update_readme:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from _common import update_readme
+
+            update_readme("export-benchmark", text)
         return 0
     load_start = list(os.getloadavg())
 

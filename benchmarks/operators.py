@@ -49,7 +49,15 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import WorkerError, best_of, format_table, peak_rss_mb, rss_mb, run_worker  # noqa: E402
+from _common import (  # noqa: E402
+    WorkerError,
+    best_of,
+    format_table,
+    peak_rss_mb,
+    rss_mb,
+    run_worker,
+    update_readme,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANTALK_SHARED", ROOT.parent / "shared"))
@@ -65,7 +73,7 @@ CASES: dict[str, tuple[str, int, str]] = {
 QUICK = ("sfm_reference_845", "FLAME_sample", "BIWI_23k")
 K_EIG = 128
 
-#: the README's targets: FLAME cold (s), speed-up over the baseline, cache hit (s), the 134k statue cold (s)
+#: the README's targets: FLAME cold (s), speed-up over the baseline (every mesh), FLAME cache hit (s), 134k cold (s)
 TARGET_FLAME_S = 0.5
 TARGET_SPEEDUP = 3.0
 TARGET_CACHE_S = 0.05
@@ -294,18 +302,18 @@ def report(result: dict[str, Any]) -> str:
         targets.append(f"at least {TARGET_SPEEDUP:g}x the baseline on every mesh: {_verdict(lo >= TARGET_SPEEDUP)} "
                        f"(wall {lo:.1f}x-{max(w for w, _ in speeds):.1f}x, CPU "
                        f"{min(c for _, c in speeds):.1f}x-{max(c for _, c in speeds):.1f}x)")
-    hits = [c["cache_hit_s"] for c in rows.values()]
-    if hits:
-        targets.append(f"under {TARGET_CACHE_S * 1e3:.0f} ms from cache: {_verdict(max(hits) < TARGET_CACHE_S)} "
-                       f"(up to {max(hits) * 1e3:.0f} ms)")
+    if "FLAME_sample" in rows:
+        hit = rows["FLAME_sample"]["cache_hit_s"]
+        targets.append(f"FLAME under {TARGET_CACHE_S * 1e3:.0f} ms from cache: {_verdict(hit < TARGET_CACHE_S)} "
+                       f"({hit * 1e3:.0f} ms)")
     if "igea_statue_134k" in rows:
         c = rows["igea_statue_134k"]
         targets.append(f"134k under {TARGET_134K_S:g} s: {_verdict(c['ours_s'] < TARGET_134K_S)} "
                        f"({c['ours_s']:.1f} s wall, {c['ours_cpu_s']:.1f} s CPU)")
     load = result.get("machine", {})
+    start, end = load.get("load_average_at_start", [float("nan")])[0], load.get("load_average_at_end", [float("nan")])[0]
     lines += ["", "Targets (wall time decides): " + "; ".join(targets) + ".",
-              f"Load average {load.get('load_average_at_start', ['?'])[0]} at the start, "
-              f"{load.get('load_average_at_end', ['?'])[0]} at the end (1 min; {load.get('cpu_count')} cores)."]
+              f"Load average {start:.1f} at the start, {end:.1f} at the end (1 min; {load.get('cpu_count')} cores)."]
     return "\n".join(lines)
 
 
@@ -321,10 +329,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", choices=sorted(CASES), help="run only these cases")
     ap.add_argument("--worker", nargs=2, metavar=("CASE", "VARIANT"), help=argparse.SUPPRESS)
     ap.add_argument("--report", type=Path, metavar="JSON", help="print the README section of a saved run and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args(argv)
 
     if args.report:
-        print(report(json.loads(args.report.read_text())))
+        text = report(json.loads(args.report.read_text()))
+        print(text)
+        if args.update_readme:
+            update_readme("operators-benchmark", text)
         return 0
     load_at_start = list(os.getloadavg())
 

@@ -297,9 +297,10 @@ def report(doc: dict) -> str:
             text += (f", against {est['dense']['run_200_epochs_pflop']:.0f} PFLOP for our network with dense gradients "
                      f"(itself a lower bound on the published code)")
         lines.append(text + ".")
+    start = machine.get("load_average_at_start", [float("nan")])[0]
+    end = machine.get("load_average_at_end", [float("nan")])[0]
     lines.append(f"{doc['encoder']} encoder, {doc['frames']} frames, {doc['steps']} timed step(s) after one warm-up "
-                 f"step for both variants; load average {machine.get('load_average_at_start', ['?'])[0]} at the "
-                 f"start, {machine.get('load_average_at_end', ['?'])[0]} at the end.")
+                 f"step for both variants; load average {start:.1f} at the start, {end:.1f} at the end.")
     return "\n".join(lines)
 
 
@@ -320,9 +321,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--topology", default=None, help=argparse.SUPPRESS)
     ap.add_argument("--method", default="sparse", help=argparse.SUPPRESS)
     ap.add_argument("--report", type=Path, metavar="JSON", help="print the README section of a saved run and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args(argv)
     if args.report:
-        print(report(json.loads(args.report.read_text())))
+        text = report(json.loads(args.report.read_text()))
+        print(text)
+        if args.update_readme:
+            sys.path.insert(0, str(Path(__file__).resolve().parent))
+            from _common import update_readme
+
+            update_readme("train-benchmark", text)
         return 0
     frames = args.frames or (8 if args.quick else 32)
     steps = args.steps or (1 if args.quick else 2)
