@@ -176,3 +176,12 @@ def update_readme(name: str, text: str, readme: Path | None = None) -> Path:
     b = doc.index(end)
     path.write_text(doc[:a] + "\n" + text.strip() + "\n" + doc[b:], encoding="utf-8")
     return path
+
+
+def print_report(saved: Path, render: Callable[[dict], str], marker: str, *, update: bool) -> int:
+    """``--report``: print ``render(json of saved)``; with ``update`` also write it between the README markers."""
+    text = render(json.loads(Path(saved).read_text()))
+    print(text)
+    if update:
+        update_readme(marker, text)
+    return 0

@@ -98,14 +98,10 @@ def main() -> int:
     ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args()
     if args.report:
-        text = report(json.loads(args.report.read_text()))
-        print(text)
-        if args.update_readme:
-            sys.path.insert(0, str(Path(__file__).resolve().parent))
-            from _common import update_readme
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from _common import print_report
 
-            update_readme("export-benchmark", text)
-        return 0
+        return print_report(args.report, report, "export-benchmark", update=args.update_readme)
     load_start = list(os.getloadavg())
 
     import soundfile as sf

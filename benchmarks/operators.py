@@ -56,7 +56,7 @@ from _common import (  # noqa: E402
     peak_rss_mb,
     rss_mb,
     run_worker,
-    update_readme,
+    print_report,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -333,11 +333,7 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
 
     if args.report:
-        text = report(json.loads(args.report.read_text()))
-        print(text)
-        if args.update_readme:
-            update_readme("operators-benchmark", text)
-        return 0
+        return print_report(args.report, report, "operators-benchmark", update=args.update_readme)
     load_at_start = list(os.getloadavg())
 
     if args.worker:

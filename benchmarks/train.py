@@ -324,14 +324,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args(argv)
     if args.report:
-        text = report(json.loads(args.report.read_text()))
-        print(text)
-        if args.update_readme:
-            sys.path.insert(0, str(Path(__file__).resolve().parent))
-            from _common import update_readme
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from _common import print_report
 
-            update_readme("train-benchmark", text)
-        return 0
+        return print_report(args.report, report, "train-benchmark", update=args.update_readme)
     frames = args.frames or (8 if args.quick else 32)
     steps = args.steps or (1 if args.quick else 2)
     encoder = args.encoder or ("mel" if args.quick else "hubert")
