@@ -10,10 +10,12 @@ without ../shared, on fixtures the project generates itself. Under CI (``CI`` se
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import numpy as np
 import pytest
 
+from scantalk.geometry.mesh import Mesh
 from tests.support.meshes import icosphere
 from tests.support.shared import REPO_ROOT, SHARED, shared_available, shared_path
 
@@ -48,3 +50,31 @@ def shared_file():
 def sphere() -> tuple[np.ndarray, np.ndarray]:
     """A 642-vertex closed sphere of radius 0.1 m."""
     return icosphere(3, 0.1)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_dir(tmp_path_factory) -> Path:
+    """A small random-initialised ScanTalk (log-mel audio, width 8) saved in our format."""
+    import torch
+
+    from scantalk.nn.audio import AudioEncoderConfig
+    from scantalk.nn.checkpoint import save_checkpoint
+    from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
+
+    torch.manual_seed(0)
+    cfg = ScanTalkConfig(
+        latent=8, width=8, n_block=2, mlp_hidden=(8, 8), k_eig=16, temporal_layers=1,
+        audio=AudioEncoderConfig(kind="mel", mel_dim=16),
+    )
+    model = ScanTalk(cfg)
+    with torch.no_grad():  # the reference zero-initialises the last layer: give it some motion
+        model.decoder.last_lin.weight.normal_(0, 1e-2)
+    return save_checkpoint(model, tmp_path_factory.mktemp("model") / "tiny")
+
+
+@pytest.fixture(scope="module")
+def face() -> Mesh:
+    """A procedural head (about 600 vertices) in the model frame."""
+    from scantalk.data.synthetic.head import procedural_head
+
+    return procedural_head(seed=3, resolution=600)

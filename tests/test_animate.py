@@ -20,33 +20,6 @@ from scantalk.pipeline import animate
 from tests.support.audio import voiced_tone
 
 
-@pytest.fixture(scope="module")
-def tiny_model_dir(tmp_path_factory) -> Path:
-    """A small random-initialised ScanTalk (log-mel audio, width 8) saved in our format."""
-    import torch
-
-    from scantalk.nn.audio import AudioEncoderConfig
-    from scantalk.nn.checkpoint import save_checkpoint
-    from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
-
-    torch.manual_seed(0)
-    cfg = ScanTalkConfig(
-        latent=8, width=8, n_block=2, mlp_hidden=(8, 8), k_eig=16, temporal_layers=1,
-        audio=AudioEncoderConfig(kind="mel", mel_dim=16),
-    )
-    model = ScanTalk(cfg)
-    with torch.no_grad():  # the reference zero-initialises the last layer: give it some motion
-        model.decoder.last_lin.weight.normal_(0, 1e-2)
-    return save_checkpoint(model, tmp_path_factory.mktemp("model") / "tiny")
-
-
-@pytest.fixture(scope="module")
-def face() -> Mesh:
-    from scantalk.data.synthetic.head import procedural_head
-
-    return procedural_head(seed=3, resolution=600)
-
-
 def test_output_keeps_input_vertex_count_order_and_frame(face, tiny_model_dir):
     anim = animate(face, (voiced_tone(1.0), 16000), model=tiny_model_dir)
     assert anim.vertices.dtype == np.float32

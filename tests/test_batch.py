@@ -12,14 +12,14 @@ from scantalk.errors import ConfigError
 from scantalk.export import read_npz
 from scantalk.geometry.io import write_mesh
 from scantalk.pipeline import animate
-from tests.test_animate import _speech, face, tiny_model_dir  # noqa: F401 - pytest fixtures
+from tests.support.audio import voiced_tone
 
 
 def test_batch_folder_matches_single_runs(tmp_path, face, tiny_model_dir, monkeypatch):  # noqa: F811
     clips = tmp_path / "clips"
     clips.mkdir()
     for i, sec in enumerate([0.7, 1.2, 0.5]):
-        sf.write(clips / f"c{i}.wav", _speech(sec) * (1 + i), 16000)
+        sf.write(clips / f"c{i}.wav", voiced_tone(sec) * (1 + i), 16000)
     (clips / "notes.txt").write_text("not audio")
     out = tmp_path / "out"
     out.mkdir()
@@ -39,7 +39,7 @@ def test_batch_folder_matches_single_runs(tmp_path, face, tiny_model_dir, monkey
 def test_batch_list_file_and_bad_clip_via_cli(tmp_path, face, tiny_model_dir, capsys):  # noqa: F811
     mesh = tmp_path / "face.ply"
     write_mesh(mesh, face)
-    sf.write(tmp_path / "a.wav", _speech(0.6), 16000)
+    sf.write(tmp_path / "a.wav", voiced_tone(0.6), 16000)
     (tmp_path / "broken.wav").write_bytes(b"RIFF nonsense")
     (tmp_path / "list.txt").write_text("a.wav\n# a comment\nbroken.wav\n")
     out = tmp_path / "out"

@@ -12,7 +12,7 @@ import pytest
 from scantalk.errors import AudioError
 from scantalk.pipeline import animate, prepare_face
 from scantalk.stream import FaceStream, pcm_chunks
-from tests.test_animate import _speech, face, tiny_model_dir  # noqa: F401 - pytest fixtures
+from tests.support.audio import voiced_tone
 
 
 @pytest.fixture(scope="module")
@@ -24,7 +24,7 @@ def prepared(face):  # noqa: F811
 @pytest.mark.parametrize("chunk", [160, 1601, 7777])
 def test_stream_equals_offline_windows(prepared, tiny_model_dir, seconds, chunk):  # noqa: F811
     """Any chunking gives the offline result of the same window settings (to 1e-5)."""
-    wave = _speech(seconds)
+    wave = voiced_tone(seconds)
     offline = animate(prepared, (wave, 16000), model=tiny_model_dir, window_s=1.0, overlap_s=0.4)
     st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4)
     pieces = [st.feed(wave[i : i + chunk]) for i in range(0, wave.shape[0], chunk)]
@@ -39,7 +39,7 @@ def test_stream_equals_offline_windows(prepared, tiny_model_dir, seconds, chunk)
 def test_frames_leave_before_the_end(prepared, tiny_model_dir):  # noqa: F811
     """Frames are emitted while audio still arrives: each has at most window + margin of audio pending."""
     st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4)
-    wave = _speech(5.0)
+    wave = voiced_tone(5.0)
     emitted_after = []
     for i in range(0, wave.shape[0], 1600):
         out = st.feed(wave[i : i + 1600])
@@ -51,7 +51,7 @@ def test_frames_leave_before_the_end(prepared, tiny_model_dir):  # noqa: F811
 
 
 def test_stereo_and_other_rates_are_converted(prepared, tiny_model_dir):  # noqa: F811
-    wave = _speech(2.0, sr=44100, channels=2)
+    wave = voiced_tone(2.0, sr=44100, channels=2)
     st = FaceStream(prepared, tiny_model_dir, sample_rate=44100, channels=2)
     for i in range(0, wave.shape[0], 4410):
         st.feed(wave[i : i + 4410])
@@ -101,7 +101,7 @@ def test_pcm_reader_stall_truncation_and_format():
 
 def test_pcm_stream_into_face_stream(prepared, tiny_model_dir):  # noqa: F811
     """stdin-style raw PCM feeding a stream gives the same animation as the float audio."""
-    wave = _speech(1.5)
+    wave = voiced_tone(1.5)
     pcm = np.clip(np.round(wave * 32767), -32768, 32767).astype("<i2")
     st = FaceStream(prepared, tiny_model_dir)
     for c in pcm_chunks(io.BytesIO(pcm.tobytes()), chunk_s=0.05):

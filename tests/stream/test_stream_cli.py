@@ -13,13 +13,13 @@ from scantalk.cli import main
 from scantalk.export import read_npz
 from scantalk.geometry.io import write_mesh
 from scantalk.pipeline import animate
-from tests.test_animate import _speech, face, tiny_model_dir  # noqa: F401 - pytest fixtures
+from tests.support.audio import voiced_tone
 
 
 def test_stream_file_and_stdin(tmp_path, face, tiny_model_dir, capsys, monkeypatch):  # noqa: F811
     mesh = tmp_path / "face.ply"
     write_mesh(mesh, face)
-    wave = _speech(2.5)
+    wave = voiced_tone(2.5)
     sf.write(tmp_path / "a.wav", wave, 16000, subtype="FLOAT")
     code = main(["stream", str(mesh), str(tmp_path / "a.wav"), "-o", str(tmp_path / "s.npz"), "--model",
                  str(tiny_model_dir), "--no-realtime", "--json", "--raw-out", str(tmp_path / "raw.f32")])
