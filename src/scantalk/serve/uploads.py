@@ -89,13 +89,14 @@ def check_mesh_size(mesh: Mesh, label: str, max_vertices: int) -> None:
 
 def check_audio(path: Path, label: str, max_audio_s: float) -> float:
     """Decode an uploaded audio file (the CLI's checks) and return its duration in seconds."""
-    from scantalk.data.audio import TARGET_SAMPLE_RATE, load_audio
+    from scantalk.constants import SAMPLE_RATE
+    from scantalk.data.audio import load_audio
 
     try:
         wave = load_audio(path)
     except AudioError as exc:
         raise AudioError(relabel(str(exc), {str(path): label})) from None
-    seconds = wave.shape[0] / TARGET_SAMPLE_RATE
+    seconds = wave.shape[0] / SAMPLE_RATE
     check_duration(seconds, label, max_audio_s)
     return seconds
 
