@@ -1,6 +1,7 @@
 """Measure the blendshape solve, render a frame in Blender, and write the README's "In Blender" section.
 
     python scripts/blender_readme.py            # needs bpy (the `blender` extra), espeak-ng, ../shared
+    python scripts/blender_readme.py --render-only | --readme-only
 
 1. ARKit solve (``../shared/data/meshes/arkit/blendshapes``: Neutral + 52 ARKit shapes): the
    default model animates the neutral from espeak-ng speech; the 52 weights are solved per frame
@@ -49,11 +50,16 @@ def frame_visemes(phones: list[tuple[str, float, float]], num_frames: int, fps: 
 
 
 def measure_arkit() -> dict:
-    from scantalk.animate import animate
     from scantalk.data.synthetic.arkit import ArkitRig
     from scantalk.data.tts import synthesize
-    from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, region_error, solve_blendshapes
+    from scantalk.export.blendshapes import (
+        BlendshapeRig,
+        mouth_vertex_weights,
+        region_error,
+        solve_blendshapes,
+    )
     from scantalk.geometry.regions import lip_and_upper_regions
+    from scantalk.pipeline import animate
 
     ark = ArkitRig.load(SHARED / "data" / "meshes" / "arkit" / "blendshapes")
     rig = BlendshapeRig(ark.names, ark.neutral.vertices, ark.deltas, ark.neutral.faces, "arkit")
@@ -93,7 +99,7 @@ def measure_arkit() -> dict:
                           "mouthClose": float(w["mouthClose"][m].mean()),
                           "closure": float(closure[m].mean()), "mouthPucker": float(w["mouthPucker"][m].mean())}
     return {"sentence": SENTENCE, "frames": int(verts.shape[0]), "fps": FPS, "vertices": int(verts.shape[1]),
-            "lip_vertices": int(len(lip)), "shapes": len(rig.names), "solve_s": solve_s,
+            "lip_vertices": len(lip), "shapes": len(rig.names), "solve_s": solve_s,
             "solver": sol.info, "mouth_region": errors, "target_relative": 0.10,
             "met": errors["solve_mouth_weighted"]["relative"] <= 0.10, "classes": classes}
 
@@ -137,11 +143,11 @@ def render_frame() -> dict:
     centre = 0.5 * (lo + hi)
     cam = bpy.data.objects.new("camera", bpy.data.cameras.new("camera"))
     cam.data.lens = 50
-    cam.location = (centre[0] + 0.12, centre[1] - 0.62, centre[2] + 0.02)
-    cam.rotation_euler = (np.pi / 2, 0.0, np.arctan2(0.12, 0.62))
+    cam.location = (centre[0] + 0.1, centre[1] - 0.5, centre[2] - 0.01)
+    cam.rotation_euler = (np.pi / 2, 0.0, np.arctan2(0.1, 0.5))
     scene.collection.objects.link(cam)
     scene.camera = cam
-    for name, loc, energy in (("key", (0.4, -0.6, 0.5), 60.0), ("fill", (-0.5, -0.4, 0.1), 20.0)):
+    for name, loc, energy in (("key", (0.4, -0.6, 0.5), 12.0), ("fill", (-0.5, -0.4, 0.1), 4.0)):
         light = bpy.data.objects.new(name, bpy.data.lights.new(name, "AREA"))
         light.data.energy, light.data.size = energy, 0.5
         light.location = tuple(centre + np.array(loc))
@@ -166,7 +172,7 @@ def render_frame() -> dict:
     keys = len(me.shape_keys.key_blocks) - 1
     return {"blender": bpy.app.version_string, "frame": frame, "frames": int(scene.frame_end),
             "shape_keys": keys, "animate_s": animate_s, "render_s": render_s, "engine": "CYCLES (CPU)",
-            "samples": 24, "resolution": 360, "vertices": int(len(me.vertices))}
+            "samples": 24, "resolution": 360, "vertices": len(me.vertices)}
 
 
 def direction_to_euler(direction: np.ndarray) -> tuple[float, float, float]:
@@ -189,13 +195,15 @@ def readme_section(r: dict) -> str:
         f"| {label} | {c['frames']} | {c['jawOpen']:.3f} | {c['closure']:.3f} | {c['mouthPucker']:.3f} |"
         for label, c in a["classes"].items())
     met = "met" if a["met"] else "missed"
+    c_open, c_bil, c_rnd = (a["classes"][k] for k in ("open vowels", "p/b/m", "rounded vowels"))
     return f"""## In Blender
 
 ![a frame rendered by Blender's Cycles (CPU) of the procedural head animated by the add-on](docs/images/blender_frame.png)
 
-Supported: **Blender 4.2 LTS to 4.5 LTS** (tested headless with `bpy` {b['blender']} from PyPI, Python 3.11).
-`pip install -e ".[blender]"` installs `bpy` for the tests and scripting; the add-on itself runs in any
-Blender of those versions.
+Supported: **Blender 4.5 LTS** (tested headless with `bpy` {b['blender']} from PyPI, Python 3.11). The
+add-on declares 4.2 LTS as its minimum and falls back to the pre-4.4 APIs (legacy actions, `sequences`), but
+is tested on 4.5 only. `pip install -e ".[blender]"` installs `bpy` for the tests and scripting (bpy 4.5
+pins numpy < 2; CI installs it beside numpy 2 with `--no-deps`, see `.ci/run`).
 
 ```bash
 scantalk blender-addon scantalk_blender.zip   # then Blender: Preferences > Add-ons > Install from Disk
@@ -245,7 +253,7 @@ model animates the neutral ({a['frames']} frames of espeak-ng speech), the weigh
 relative to the motion's RMS there ({e['static']['motion_rms'] * 1000:.3f} mm); target <= 10 %: **{met}**
 ({100 * e['solve_mouth_weighted']['relative']:.1f} %). Even unbounded weights leave
 {100 * e['unbounded_floor']['relative']:.1f} %: the model's lip motion on this mesh is only partly in the span of
-ARKit's shapes, and the rest would need negative weights, which a rig cannot play.
+ARKit's shapes, and the bounded fit loses the rest to weights that would have to leave [0, 1].
 
 | fit | RMS error mm | relative |
 |---|---:|---:|
@@ -258,6 +266,11 @@ lips close):
 |---|---:|---:|---:|---:|
 {cls}
 
+jawOpen is {c_open['jawOpen'] / max(c_bil['jawOpen'], 1e-9):.1f}x higher on open vowels than on p/b/m and
+{c_open['jawOpen'] / max(c_rnd['jawOpen'], 1e-9):.1f}x higher than on rounded vowels; the lips close furthest on
+p/b/m (closure {c_bil['closure']:.2f} against {c_open['closure']:.2f} on open vowels); mouthPucker is highest on
+rounded vowels but stays tiny ({c_rnd['mouthPucker']:.3f}): the default model barely rounds the lips on this mesh.
+
 Generated by `python scripts/blender_readme.py` from `docs/blender_results.json` (load average
 {r['load_average'][0]:.1f} while it ran).
 """
@@ -269,16 +282,19 @@ def update_readme(section: str) -> None:
     begin, end = "<!-- blender:begin -->", "<!-- blender:end -->"
     block = f"{begin}\n{section}{end}"
     if begin in text:
-        text = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda _: block, text, flags=re.S)
+        text = re.sub(re.escape(begin) + ".*?" + re.escape(end), lambda _: block, text, flags=re.DOTALL)
     else:
         text = text.replace("## Benchmarks", f"{block}\n\n## Benchmarks", 1)
     readme.write_text(text)
 
 
 def main() -> int:
-    only_readme = "--readme-only" in sys.argv
-    if only_readme:
+    if "--readme-only" in sys.argv:
         results = json.loads(RESULTS.read_text())
+    elif "--render-only" in sys.argv:  # keep the measured ARKit numbers, render again
+        results = json.loads(RESULTS.read_text())
+        results["render"] = render_frame()
+        RESULTS.write_text(json.dumps(results, indent=2) + "\n")
     else:
         results = {"arkit": measure_arkit(), "render": render_frame(), "load_average": list(os.getloadavg())}
         RESULTS.write_text(json.dumps(results, indent=2) + "\n")

@@ -422,7 +422,7 @@ def write_gltf_rig(path: str | os.PathLike[str], rig: BlendshapeRig, *,
         accessors.append(a)
         return len(accessors) - 1
 
-    f32 = lambda a: np.asarray(a, "<f4")  # noqa: E731
+    f32 = lambda a: np.asarray(a, "<f4")
     attrs = g.Attributes(POSITION=add(f32(rig.neutral), g.FLOAT, g.VEC3, True))
     indices = None
     if rig.faces is not None:

@@ -19,9 +19,9 @@ import json
 import numpy as np
 import pytest
 
+from scantalk.animation import Animation
 from scantalk.data.synthetic.head import procedural_head
 from scantalk.export import read_gltf_animation, read_npz, write_animation
-from tests.support.animations import make_animation
 
 pytestmark = pytest.mark.blender
 
@@ -43,7 +43,7 @@ def animation(tmp_path_factory):
     disp = disp + 0.002 * np.sin(2 * np.pi * 2 * t + 20 * v0[..., 0:1])
     verts = (v0 + disp).astype(np.float32)
     root = tmp_path_factory.mktemp("blender_exports")
-    write_animation(root / "ref.npz", make_animation(verts, head.faces, FPS))
+    write_animation(root / "ref.npz", Animation.checked(verts, head.faces, FPS))
     ref = read_npz(root / "ref.npz")
     return root, ref
 
@@ -72,7 +72,7 @@ def _mesh_cache_object(bpy, ref, path, cache_format):
 
 def test_pc2_through_mesh_cache_modifier(bpy, animation):
     root, ref = animation
-    path = write_animation(root / "a.pc2", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
+    path = write_animation(root / "a.pc2", ref, overwrite=True).path
     obj, mod = _mesh_cache_object(bpy, ref, path, "PC2")
     mod.frame_start = 1.0  # scene frame 1 plays the cache's first sample
     for f in FRAMES:
@@ -87,7 +87,7 @@ def test_mdd_through_mesh_cache_modifier_in_seconds(bpy, animation, scene_fps):
     """MDD stores per-frame times: read in TIME mode they must land on the right scene frames at
     any scene fps (at twice our fps, scene frame 2f + 1 shows our frame f)."""
     root, ref = animation
-    path = write_animation(root / "a.mdd", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
+    path = write_animation(root / "a.mdd", ref, overwrite=True).path
     bpy.context.scene.render.fps = scene_fps
     obj, mod = _mesh_cache_object(bpy, ref, path, "MDD")
     mod.time_mode = "TIME"
@@ -101,7 +101,7 @@ def test_mdd_through_mesh_cache_modifier_in_seconds(bpy, animation, scene_fps):
 @pytest.mark.parametrize("ext", [".glb", ".gltf"])
 def test_gltf_through_blender_importer(bpy, animation, ext):
     root, ref = animation
-    res = write_animation(root / f"a{ext}", make_animation(ref.vertices, ref.faces, FPS), overwrite=True)
+    res = write_animation(root / f"a{ext}", ref, overwrite=True)
     tol = res.info["error_bound"] + 1e-6
     bpy.context.scene.render.fps = int(FPS)  # the importer maps seconds to frames at this fps
     assert bpy.ops.import_scene.gltf(filepath=str(res.path)) == {"FINISHED"}
@@ -121,7 +121,7 @@ def test_gltf_through_blender_importer(bpy, animation, ext):
 
 def test_usd_through_blender_importer(bpy, animation):
     root, ref = animation
-    path = write_animation(root / "a.usdc", make_animation(ref.vertices, ref.faces, FPS), overwrite=True).path
+    path = write_animation(root / "a.usdc", ref, overwrite=True).path
     assert bpy.ops.wm.usd_import(filepath=str(path)) == {"FINISHED"}
     (obj,) = _mesh_objects(bpy)
     scene = bpy.context.scene
@@ -141,7 +141,8 @@ def test_usd_through_blender_importer(bpy, animation):
 @pytest.mark.parametrize("fmt", ["obj", "ply"])
 def test_mesh_sequence_through_blender_importers(bpy, animation, fmt):
     root, ref = animation
-    res = write_animation(root / f"seq_{fmt}", make_animation(ref.vertices, ref.faces, FPS), format=fmt, overwrite=True)
+    res = write_animation(root / f"seq_{fmt}", ref, format=fmt,
+                          overwrite=True)
     meta = json.loads((res.path / "sequence.json").read_text())
     frames = sorted(res.path.glob(f"*.{fmt}"))
     assert len(frames) == T and float(meta["fps"]) == FPS
@@ -161,7 +162,7 @@ def test_mesh_sequence_through_blender_importers(bpy, animation, fmt):
 def test_gltf_exported_by_blender_reads_back(bpy, animation):
     """Import our GLB, export it again with Blender's glTF exporter, re-read with our reader."""
     root, ref = animation
-    res = write_animation(root / "in.glb", make_animation(ref.vertices, ref.faces, FPS), overwrite=True)
+    res = write_animation(root / "in.glb", ref, overwrite=True)
     tol = res.info["error_bound"] + 1e-5
     bpy.context.scene.render.fps = int(FPS)
     bpy.ops.import_scene.gltf(filepath=str(res.path))
@@ -171,7 +172,7 @@ def test_gltf_exported_by_blender_reads_back(bpy, animation):
     assert bpy.ops.export_scene.gltf(filepath=str(out), export_format="GLB",
                                      export_animations=True, export_morph=True,
                                      export_normals=False, export_apply=False) == {"FINISHED"}
-    verts, faces, times = read_gltf_animation(out)
+    verts, _, times = read_gltf_animation(out)
     assert verts.shape[1] == ref.vertices.shape[1], "Blender's exporter split or merged vertices"
     frames = np.rint(times * FPS).astype(int)
     assert frames[0] == 0 and frames[-1] == T - 1

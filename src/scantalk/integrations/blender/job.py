@@ -51,14 +51,11 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         scantalk.errors.ScanTalkError: bad input or a failed run (one-line message).
         Cancelled: when ``progress`` raises it.
     """
+    from scantalk.animation import Animation
     from scantalk.errors import ConfigError
     from scantalk.export._common import write_wav
     from scantalk.geometry.mesh import Mesh
-
-    try:
-        from scantalk.pipeline import animate
-    except ImportError:  # scantalk before the pipeline module was named so
-        from scantalk.animate import animate
+    from scantalk.pipeline import animate
 
     apply_as = _str(request, "apply_as") or "SHAPE_KEYS"
     if apply_as not in APPLY_MODES:
@@ -92,7 +89,7 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         from scantalk.export.pointcache import write_pc2
 
         pc2 = out_dir / f"{name}.pc2"
-        write_pc2(pc2, verts, None, anim.fps, overwrite=True)
+        write_pc2(pc2, Animation.checked(verts, None, anim.fps, name=pc2), overwrite=True)
         result["pc2_file"] = str(pc2)
     elif apply_as == "SHAPE_KEYS":
         from scantalk.export.gltf import default_max_error, pca_basis
@@ -101,7 +98,11 @@ def run_job(request: dict[str, Any], progress: Callable[[int, int], None] | None
         result.update(pca_base=pca.base, pca_targets=pca.targets, pca_weights=pca.weights)
         anim.report["pca"] = {"targets": int(pca.targets.shape[0]), "max_error": pca.max_error}
     else:
-        from scantalk.export.blendshapes import BlendshapeRig, mouth_vertex_weights, solve_blendshapes
+        from scantalk.export.blendshapes import (
+            BlendshapeRig,
+            mouth_vertex_weights,
+            solve_blendshapes,
+        )
         from scantalk.geometry.align import estimate_alignment
 
         names = tuple(str(n) for n in np.asarray(request["rig_names"]).tolist())
@@ -128,9 +129,8 @@ def write_arrays(path: str | Path, arrays: dict[str, Any]) -> None:
 
     clean = {k: (np.asarray(v, dtype=np.str_) if isinstance(v, str) else np.asarray(v))
              for k, v in arrays.items() if v is not None}
-    with atomic_path(path, suffix=".npz") as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez(fh, **clean)
+    with atomic_path(path, suffix=".npz") as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **clean)
 
 
 def main(argv: list[str] | None = None) -> int:
