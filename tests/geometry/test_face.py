@@ -18,6 +18,7 @@ from scantalk.geometry.face.features import locate_mouth
 from scantalk.geometry.face.pose import rotation_angle_deg
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.inspect import inspect_mesh
+from scantalk.geometry.io import read_mesh
 from scantalk.geometry.topology import boundary_loops
 from tests.helpers import icosphere
 
@@ -114,3 +115,16 @@ def test_the_video_camera_frames_the_face_not_the_bounding_box():
     face = Renderer(f, v, size=(64, 64), focus=((0.0, -0.02, 0.03), 0.13))
     assert face.views[0].scale > 2.0 * whole.views[0].scale
     assert abs(face.views[0].center[1] + 0.02) < 0.05
+
+
+@pytest.mark.parametrize("relative", [
+    "data/meshes/flame/FLAME_sample.ply",
+    "data/meshes/multiface_templates/20171024.ply",
+    "data/meshes/multiface_templates/20180226.ply",
+    "data/meshes/biwi6_templates/F1.obj",
+])
+def test_registered_faces_already_in_the_model_frame_are_left_upright(shared_file, relative):
+    mesh = read_mesh(shared_file(relative))
+    t = estimate_alignment(mesh.vertices, mesh.faces).to_dict()["transform"]
+    np.testing.assert_allclose(np.asarray(t["rotation"]), np.eye(3), atol=1e-9)  # these two Multiface fit ~10 deg off
+    assert t["scale"] == 1.0

@@ -16,7 +16,9 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
 3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
    plane, profile search and ICP with scale against our procedural reference face), used when its
    confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD`. A fitted rotation within
-   8 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned); the scale is
+   15 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned, and captured faces
+   differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
+   templates, already in the model frame, fit 8.6-10.6 degrees off); the scale is
    snapped to m / cm / mm when the fit and the size agree within a factor 1.4 (or the fit alone within 8 %);
    otherwise the fitted scale is used as is (a face sized like the reference face);
 4. otherwise the axes as given (``up``/``forward``; default y up, +z front), the units from the size
@@ -59,7 +61,9 @@ _AXES = {
     "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
     "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0),
 }
-_SNAP_DEG = 8.0
+#: see the module doc: larger than the fit's pitch bias on registered faces, small enough that a
+#: uniformly random rotation is snapped in only ~2 % of cases
+_SNAP_DEG = 15.0
 #: the 24 axis-aligned rotations (the cube's rotation group)
 _AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
 
