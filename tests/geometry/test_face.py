@@ -6,14 +6,19 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from scantalk.data.synthetic.head import procedural_head, reference_face_arrays, sculpted_bust
+from scantalk.data.synthetic.head import (
+    procedural_head,
+    reference_face_arrays,
+    sculpted_bust,
+)
 from scantalk.geometry import Mesh
 from scantalk.geometry.align import estimate_alignment
 from scantalk.geometry.face import CONFIDENCE_THRESHOLD, estimate_pose, fit_landmarks
-from scantalk.geometry.face.features import locate_mouth, nose_tip
+from scantalk.geometry.face.features import locate_mouth
 from scantalk.geometry.face.pose import rotation_angle_deg
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.inspect import inspect_mesh
+from scantalk.geometry.io import read_mesh
 from scantalk.geometry.topology import boundary_loops
 from tests.support.meshes import icosphere
 
@@ -63,7 +68,7 @@ def test_transform_and_landmarks_override_the_fit():
     ref = reference_face()
     r, k, t = _pose(3)
     pts = (ref.landmarks - t) @ r / k  # user points that map onto the reference's landmarks
-    s, rot, tr, res = fit_landmarks(pts, ref.landmark_ids)
+    s, rot, _, res = fit_landmarks(pts, ref.landmark_ids)
     assert res < 1e-9 and s == pytest.approx(k) and rotation_angle_deg(rot, r) < 1e-6
     lm68 = np.zeros((68, 3))
     lm68[ref.landmark_ids] = pts
@@ -96,3 +101,30 @@ def test_reference_asset_is_current():
     ref = reference_face()
     for name in ("core_points", "core_normals", "profile", "landmarks", "nose_tip"):
         np.testing.assert_allclose(getattr(ref, name), fresh[name], atol=1e-9, err_msg=name)
+
+
+def test_the_video_camera_frames_the_face_not_the_bounding_box():
+    from scantalk.export.render import Renderer
+
+    head = procedural_head(seed=0, resolution=1500)
+    # a big block below the face (shoulders): the bounding box doubles, the face does not
+    body = Mesh(*icosphere(2, 0.25))
+    v = np.concatenate([head.vertices, body.vertices + np.array([0.0, -0.45, -0.05])])
+    f = np.concatenate([head.faces, body.faces + len(head.vertices)])
+    whole = Renderer(f, v, size=(64, 64))
+    face = Renderer(f, v, size=(64, 64), focus=((0.0, -0.02, 0.03), 0.13))
+    assert face.views[0].scale > 2.0 * whole.views[0].scale
+    assert abs(face.views[0].center[1] + 0.02) < 0.05
+
+
+@pytest.mark.parametrize("relative", [
+    "data/meshes/flame/FLAME_sample.ply",
+    "data/meshes/multiface_templates/20171024.ply",
+    "data/meshes/multiface_templates/20180226.ply",
+    "data/meshes/biwi6_templates/F1.obj",
+])
+def test_registered_faces_already_in_the_model_frame_are_left_upright(shared_file, relative):
+    mesh = read_mesh(shared_file(relative))
+    t = estimate_alignment(mesh.vertices, mesh.faces).to_dict()["transform"]
+    np.testing.assert_allclose(np.asarray(t["rotation"]), np.eye(3), atol=1e-9)  # these two Multiface fit ~10 deg off
+    assert t["scale"] == 1.0

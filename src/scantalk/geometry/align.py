@@ -16,8 +16,10 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
 3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
    plane, profile search and ICP with scale against our procedural reference face), used when its
    confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD`. A fitted rotation within
-   8 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned); the scale is
-   snapped to m / cm / mm when the fit and the size agree within 30 % (or the fit alone within 8 %);
+   15 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned, and captured faces
+   differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
+   templates, already in the model frame, fit 8.6-10.6 degrees off); the scale is
+   snapped to m / cm / mm when the fit and the size agree within a factor 1.4 (or the fit alone within 8 %);
    otherwise the fitted scale is used as is (a face sized like the reference face);
 4. otherwise the axes as given (``up``/``forward``; default y up, +z front), the units from the size
    (:func:`scantalk.geometry.face.guess_units`: an extent of 0.1-1 means metres, 10-100 cm,
@@ -38,7 +40,13 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from scantalk.errors import MeshError
-from scantalk.geometry.face.pose import CONFIDENCE_THRESHOLD, PoseFit, estimate_pose, fit_landmarks, rotation_angle_deg
+from scantalk.geometry.face.pose import (
+    CONFIDENCE_THRESHOLD,
+    PoseFit,
+    estimate_pose,
+    fit_landmarks,
+    rotation_angle_deg,
+)
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.units import UNIT_SCALE, UnitsGuess, guess_units, snap_scale
 
@@ -53,7 +61,9 @@ _AXES = {
     "+y": (0.0, 1.0, 0.0), "-y": (0.0, -1.0, 0.0),
     "+z": (0.0, 0.0, 1.0), "-z": (0.0, 0.0, -1.0),
 }
-_SNAP_DEG = 8.0
+#: see the module doc: larger than the fit's pitch bias on registered faces, small enough that a
+#: uniformly random rotation is snapped in only ~2 % of cases
+_SNAP_DEG = 15.0
 #: the 24 axis-aligned rotations (the cube's rotation group)
 _AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
 
@@ -77,7 +87,7 @@ class Alignment:
         object.__setattr__(self, "translation", t)
 
     @classmethod
-    def from_matrix(cls, matrix: np.ndarray) -> "Alignment":
+    def from_matrix(cls, matrix: np.ndarray) -> Alignment:
         """From a 4x4 similarity matrix (uniform scale, rotation, translation)."""
         m = np.asarray(matrix, dtype=np.float64)
         if m.shape != (4, 4) or not np.isfinite(m).all():
@@ -209,9 +219,9 @@ def _explicit_scale(scale: float | None, units: str | None, steps: list[str]) ->
 
 
 def _fitted_units(fit_scale: float, extent_unit: UnitsGuess) -> tuple[str, float]:
-    """The unit when the fit and the size agree (within 30 %), or when the fit alone is within
-    8 % of a unit; else the fitted scale itself."""
-    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.3):
+    """The unit when the fit and the size agree (within a factor 1.4: faces differ from the
+    reference that much), or when the fit alone is within 8 % of a unit; else the fitted scale."""
+    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.4):
         return extent_unit.unit, extent_unit.scale_to_metres
     return snap_scale(fit_scale)
 

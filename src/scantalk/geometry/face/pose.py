@@ -37,7 +37,7 @@ from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.surface import plane_section, sample_surface
 from scantalk.geometry.face.units import guess_units
 
-__all__ = ["PoseFit", "estimate_pose", "fit_landmarks", "CONFIDENCE_THRESHOLD", "rotation_angle_deg"]
+__all__ = ["CONFIDENCE_THRESHOLD", "PoseFit", "estimate_pose", "fit_landmarks", "rotation_angle_deg"]
 
 #: below this the CLI says the pose is unsure and suggests --up/--forward, --landmarks, --transform
 CONFIDENCE_THRESHOLD = 0.5
@@ -220,7 +220,7 @@ def _profile_candidates(section2d: np.ndarray, rng: np.random.Generator, top: in
         if all(r[5] != q[5] or abs(np.angle(np.exp(1j * (r[4] - q[4])))) > np.radians(15)
                or np.linalg.norm(r[3] - q[3]) > 0.03 * r[1] or max(r[1] / q[1], q[1] / r[1]) > 1.25 for q in kept):
             kept.append(r)
-        if len(kept) == 16:
+        if len(kept) == 12:
             break
     tree = cKDTree(section2d)
     refined = []
@@ -282,7 +282,7 @@ def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray,
     _, idx = tree.query(y)
     z_f = s * x[idx] @ r.T + t
     _, qi = _reference_tree().query(q)  # q is a subset of the core points: their own normals
-    z_all = s * x[:1200] @ r.T + t  # the sample is in random order: its head is a uniform subset
+    z_all = s * x[:800] @ r.T + t  # the sample is in random order: its head is a uniform subset
     inbox = np.all((z_all > _BOX_LO) & (z_all < _BOX_HI), axis=1)
     z_b = z_all[inbox]
     if len(z_b) > len(q):
@@ -335,6 +335,14 @@ def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray)
     return 0.5 * (float(np.minimum(df, _TRUNC_M).mean()) + back), float(inl.mean()), rms
 
 
+def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
+    from scantalk.geometry.face.features import mouth_opening_loop
+
+    _, s, r, t = fit[:4]
+    model = (s / r0) * (v - c0) @ r.T + t
+    return mouth_opening_loop(model, f, reference_face().nose_tip) is not None
+
+
 def _confidence(inliers: float, margin: float) -> float:
     # measured on the pose benchmark: right fits have 60-100 % inliers and a margin of
     # 1-4 mm; wrong ones under 45 % or a margin under 0.5 mm
@@ -366,7 +374,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         return PoseFit(1.0, np.eye(3), np.zeros(3), 0.0, 0.0, float("inf"), 0.0, 1.0, "degenerate")
     x = (pts - c0) / r0
     tree = cKDTree(x)
-    planes = _symmetry_planes(x, tree, rng)
+    planes = _symmetry_planes(x, tree, rng, keep=3)
     vn = (v - c0) / r0
     inits: list[tuple[float, np.ndarray, np.ndarray, str]] = []
     for n, d, _ in planes:
@@ -379,7 +387,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             continue
         o = n * d
         u = (sec - o) @ e
-        for _, k, a_mat, t2 in _profile_candidates(u, rng):
+        for _, k, a_mat, t2 in _profile_candidates(u, rng, top=5):
             c_dir = e @ a_mat[:, 0] / k
             b_dir = e @ a_mat[:, 1] / k
             rot_fwd = np.stack([np.cross(b_dir, c_dir), b_dir, c_dir], 1)  # reference -> sample
@@ -395,12 +403,12 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         inits.append((s_m, np.eye(3), nose_guess - s_m * front, "kept+icp"))
     coarse = []
     for s, r, t, method in inits:
-        s, r, t = _icp(x, tree, s, r, t, iters=5, sub=250)
+        s, r, t = _icp(x, tree, s, r, t, iters=4, sub=200)
         coarse.append((_score(x, tree, s, r, t)[0], s, r, t, method))
     coarse.sort(key=lambda q: q[0])
     fits = []
-    for _, s, r, t, method in coarse[:5]:
-        s, r, t = _icp(x, tree, s, r, t, iters=14, sub=500)
+    for _, s, r, t, method in coarse[:4]:
+        s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
     if not fits:
@@ -408,7 +416,25 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                        seconds=time.perf_counter() - t0)
     fits.sort(key=lambda q: q[0])
     best = fits[0]
-    others = [q[0] for q in fits[1:] if rotation_angle_deg(q[2], best[2]) > 30.0]
+    # the face upside down (half a turn about the viewing axis through the nose) is the commonest
+    # near-tie: fit it explicitly, keep the better of the two and count it in the margin
+    flip = np.diag([-1.0, -1.0, 1.0])
+    nose = reference_face().nose_tip
+    s_f, r_f, t_f = _icp(x, tree, best[1], flip @ best[2], flip @ (best[3] - nose) + nose, iters=10, sub=400)
+    cost_f, inl_f, rms_f = _score(x, tree, s_f, r_f, t_f)
+    flipped = (cost_f, s_f, r_f, t_f, inl_f, rms_f, best[6] + "+flip")
+    mouth_cue = None
+    if f is not None:
+        # a mouth opening below the nose breaks the tie: upside down, none is there
+        up_ok, flip_ok = (_has_mouth_below_nose(v, f, c0, r0, q) for q in (best, flipped))
+        if up_ok != flip_ok:
+            mouth_cue = best if up_ok else flipped
+    fits.append(flipped)
+    fits.sort(key=lambda q: q[0])
+    best = fits[0] if mouth_cue is None else mouth_cue
+    others = [q[0] for q in fits if rotation_angle_deg(q[2], best[2]) > 30.0 and mouth_cue is None]
+    others += [q[0] for q in coarse[4:] if rotation_angle_deg(q[2], best[2]) > 30.0
+               and rotation_angle_deg(q[2], flip @ best[2]) > 30.0]
     margin = (min(others) - best[0]) if others else _TRUNC_M
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
