@@ -23,7 +23,7 @@ def main() -> int:
     from scantalk.data.synthetic.phonemes import espeak_to_visemes
     from scantalk.data.synthetic.render import contact_sheet, render, write_png
     from scantalk.data.synthetic.rig import locate_mouth
-    from scantalk.data.synthetic.speech import Voice, synthesize
+    from scantalk.data.tts import Voice, synthesize
     from scantalk.geometry.io import read_mesh
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
