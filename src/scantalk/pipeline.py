@@ -22,9 +22,18 @@ from typing import Any
 import numpy as np
 
 from scantalk.animation import Animation
+from scantalk.assets import default_model_path
 from scantalk.constants import SAMPLE_RATE
 from scantalk.cost import estimate_cost
+from scantalk.data.audio import load_audio, load_audio_array
+from scantalk.data.tts import Voice, synthesize
 from scantalk.errors import ConfigError, MeshError
+from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
+from scantalk.geometry.io import read_mesh
+from scantalk.geometry.mesh import Mesh
+from scantalk.geometry.repair import repair_mesh
+from scantalk.nn.checkpoint import load_model
 from scantalk.nn.inference import model_operators, predict_displacements
 from scantalk.runtime import apply_threads
 
@@ -35,12 +44,9 @@ DEFAULT_MAX_VERTICES = 250_000
 
 
 def _load_waveform(audio: Any, text: str | None, voice: str | None) -> tuple[np.ndarray, str | None]:
-    from scantalk.data.audio import load_audio, load_audio_array
-
     if text is not None:
         if audio is not None:
             raise ConfigError("give either an audio file or --text, not both")
-        from scantalk.data.synthetic.speech import Voice, synthesize
 
         speech = synthesize(text, Voice(voice or "en-us"), sample_rate=SAMPLE_RATE)
         return load_audio_array(speech.audio, speech.sample_rate), None
@@ -68,7 +74,6 @@ def _landmark_points(mesh: Any, landmarks: np.ndarray | None) -> np.ndarray | No
 def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, alignment: Any,
                  warnings: list[str]) -> dict[str, Any]:
     """Nose, mouth and the face's centre and radius in the user's frame (the video frames it)."""
-    from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
 
     likeness = face_likeness(model_vertices)
     if not likeness["looks_like_face"]:
@@ -162,10 +167,6 @@ def prepare_face(
     The other arguments are :func:`animate`'s; ``landmarks`` are (68,) or (51,) vertex ids of
     the input mesh or (K, 3) points in its frame.
     """
-    from scantalk.geometry.align import estimate_alignment
-    from scantalk.geometry.io import read_mesh
-    from scantalk.geometry.mesh import Mesh
-    from scantalk.geometry.repair import repair_mesh
 
     user_mesh = mesh if isinstance(mesh, Mesh) else read_mesh(mesh)
     if user_mesh.is_point_cloud:
@@ -208,11 +209,8 @@ def prepare_face(
 
 def resolve_model(model: Any, device: str = "cpu") -> Any:
     """A loaded model (None = the embedded default, a path = a checkpoint) on ``device``, in eval mode."""
-    from scantalk.nn.checkpoint import load_model
 
     if model is None:
-        from scantalk.assets import default_model_path
-
         model = load_model(default_model_path())
     elif isinstance(model, (str, Path)):
         model = load_model(model)

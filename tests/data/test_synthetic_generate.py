@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from scantalk.data.synthetic import speech
+from scantalk.data import tts as speech
 from scantalk.data.synthetic.generate import SynthConfig, write_dataset
 
 pytestmark = pytest.mark.skipif(not speech.espeak_available(), reason="needs espeak-ng")
@@ -122,7 +122,6 @@ def test_cli_synth_writes_a_dataset(tmp_path):
 
 @pytest.mark.slow
 def test_scantalk_train_reads_the_synthetic_dataset(tmp_path):
-    pytest.importorskip("scantalk.train.trainer")
     from scantalk.cli import main
 
     repo = Path(__file__).resolve().parents[2]

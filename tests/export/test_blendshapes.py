@@ -62,7 +62,7 @@ def viseme_means(weights: np.ndarray, names, visemes: np.ndarray) -> dict[str, d
 
 @pytest.fixture(scope="module")
 def procedural_case():
-    from scantalk.data.synthetic.speech import espeak_available, synthesize
+    from scantalk.data.tts import espeak_available, synthesize
 
     if not espeak_available():
         pytest.skip("needs espeak-ng")

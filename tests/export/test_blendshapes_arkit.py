@@ -21,7 +21,7 @@ pytestmark = [pytest.mark.shared, pytest.mark.slow]
 
 def test_arkit_solve_follows_speech(shared_file):
     from scantalk.data.synthetic.arkit import ArkitRig
-    from scantalk.data.synthetic.speech import espeak_available, synthesize
+    from scantalk.data.tts import espeak_available, synthesize
     from scantalk.export.blendshapes import (
         BlendshapeRig,
         mouth_vertex_weights,

@@ -8,7 +8,7 @@ import pytest
 from scantalk.errors import MeshError
 from scantalk.geometry.align import Alignment, estimate_alignment, rotation_from_up_forward
 from scantalk.geometry.face import guess_units
-from tests.helpers import icosphere
+from tests.support.meshes import icosphere
 
 
 def _face_like() -> tuple[np.ndarray, np.ndarray]:

@@ -47,7 +47,7 @@ def speech_wav(inputs) -> Path:
     """About 2 s of espeak-ng speech as a WAV file."""
     import soundfile as sf
 
-    from scantalk.data.synthetic.speech import synthesize
+    from scantalk.data.tts import synthesize
 
     utt = synthesize("Put the big map back on the table.")
     path = inputs["dir"] / "speech.wav"

@@ -15,7 +15,7 @@ import json
 import logging
 from pathlib import Path
 
-from scantalk.errors import ConfigError
+from scantalk.errors import ConfigError, ScanTalkError
 
 __all__ = ["add_parser", "run"]
 
@@ -131,8 +131,6 @@ def run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     """``python -m scantalk.cli.train CONFIG ...``: the ``train`` command alone (same options)."""
     import sys
-
-    from scantalk.errors import ScanTalkError
 
     parser = argparse.ArgumentParser(prog="scantalk")
     sub = parser.add_subparsers(dest="command")

@@ -14,7 +14,8 @@ from typing import Any
 
 import numpy as np
 
-from scantalk.data.audio import TARGET_SAMPLE_RATE, load_audio
+from scantalk.constants import SAMPLE_RATE
+from scantalk.data.audio import load_audio
 from scantalk.errors import AudioError, ConfigError, ExportError, MeshError, ScanTalkError
 from scantalk.export.gltf import read_gltf_animation
 from scantalk.geometry.align import axis_vector, rotation_from_up_forward
@@ -93,7 +94,7 @@ def check_audio(path: Path, label: str, max_audio_s: float) -> float:
         wave = load_audio(path)
     except AudioError as exc:
         raise AudioError(relabel(str(exc), {str(path): label})) from None
-    seconds = wave.shape[0] / TARGET_SAMPLE_RATE
+    seconds = wave.shape[0] / SAMPLE_RATE
     check_duration(seconds, label, max_audio_s)
     return seconds
 

@@ -65,7 +65,7 @@ def worker_main(conn: Connection, model_spec: str | None, threads: int) -> None:
 
 
 def _synthesise(text: str, voice: str | None) -> tuple[Any, int]:
-    from scantalk.data.synthetic.speech import Voice, synthesize
+    from scantalk.data.tts import Voice, synthesize
 
     speech = synthesize(text, Voice(voice or "en-us"), sample_rate=16_000)
     return speech.audio, int(speech.sample_rate)

@@ -19,7 +19,7 @@ import pytest
 
 from scantalk.cli import main as cli_main
 from scantalk.cli.blender_addon import ADDON_MODULE, write_addon_zip
-from scantalk.data.synthetic.speech import espeak_available, synthesize
+from scantalk.data.tts import espeak_available, synthesize
 from scantalk.export import read_npz
 
 pytestmark = [pytest.mark.blender, pytest.mark.slow,

@@ -21,9 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.constants import ARKIT_NAMES
 from scantalk.errors import DataError, MeshError
-from scantalk.export.blendshapes import ARKIT_NAMES
+from scantalk.geometry.io import read_mesh
 from scantalk.geometry.mesh import Mesh
+
 
 @dataclass
 class ArkitRig:
@@ -41,7 +43,6 @@ class ArkitRig:
         Raises:
             DataError: no ``Neutral.obj``, no ``jawOpen.obj``, or a shape whose vertex count differs.
         """
-        from scantalk.geometry.io import read_mesh
 
         d = Path(directory)
         neutral_path = d / "Neutral.obj"
