@@ -48,7 +48,8 @@ def frame_visemes(phones, num_frames: int, fps: float) -> np.ndarray:
 
 
 def viseme_means(weights: np.ndarray, names, visemes: np.ndarray) -> dict[str, dict[str, float]]:
-    """Mean jawOpen, mouthClose / jawOpen (lip closure against the jaw) and mouthPucker per class."""
+    """Per class: mean jawOpen, mouthClose / jawOpen (lip closure against the jaw), jawOpen - mouthClose
+    (the lips' opening in ARKit's convention: mouthClose closes the lips against an open jaw), mouthPucker."""
     w = {n: weights[:, names.index(n)] for n in ("jawOpen", "mouthClose", "mouthPucker")}
     closure = w["mouthClose"] / np.maximum(w["jawOpen"], 1e-3)
     out = {}
@@ -56,6 +57,7 @@ def viseme_means(weights: np.ndarray, names, visemes: np.ndarray) -> dict[str, d
         m = np.isin(visemes, list(cls))
         out[label] = {"frames": int(m.sum()), "jawOpen": float(w["jawOpen"][m].mean()),
                       "closure": float(np.clip(closure[m], 0, 1).mean()),
+                      "lip_opening": float((w["jawOpen"][m] - w["mouthClose"][m]).mean()),
                       "mouthPucker": float(w["mouthPucker"][m].mean())}
     return out
 

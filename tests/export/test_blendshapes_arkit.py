@@ -2,11 +2,11 @@
 
 The default model animates the ARKit neutral from espeak-ng speech; the 51 shapes present (no
 tongueOut) are solved and re-synthesised. Measured (scripts/blender_readme.py, README "In
-Blender"): the bounded weights reproduce the mouth region to about 15 % of the motion's RMS with
-mouth-weighted fitting (27 % uniform), against 100 % for the static neutral: the issue's 10 %
-target is NOT met, because even unbounded weights leave 7 % (the model's motion is only partly
-in the span of ARKit's shapes, and largely needs negative weights there). This test guards the
-measured level and the phone-class behaviour.
+Blender"): the issue's 10 % target is NOT met, because even unbounded weights leave a floor (the
+model's motion is only partly in the span of ARKit's shapes, and largely needs negative weights
+there); how far above 10 % depends on the default model. This test guards what the SOLVER owns:
+the bounded weights stay within a small factor of the unbounded least-squares floor on the same
+motion, far below the static and jawOpen-only baselines, and the phone-class behaviour.
 """
 
 from __future__ import annotations
@@ -43,9 +43,21 @@ def test_arkit_solve_follows_speech(shared_file):
     lip, _ = lip_and_upper_regions(ark.neutral)
     err = region_error(rig.synthesize(sol.weights), verts, rig.neutral, lip)
     static = region_error(np.repeat(rig.neutral[None], len(verts), 0), verts, rig.neutral, lip)
-    assert err["relative"] <= 0.20 and static["relative"] == pytest.approx(1.0)
+    assert static["relative"] == pytest.approx(1.0)
+    # the floor: unbounded least squares on the lip region alone (negative weights allowed)
+    b = rig.deltas[:, lip].reshape(len(rig.names), -1).T
+    x = (verts - rig.neutral[None])[:, lip].reshape(len(verts), -1).T
+    unbounded = rig.neutral[None].repeat(len(verts), 0).astype(np.float64)
+    unbounded[:, lip] += (b @ np.linalg.lstsq(b, x, rcond=None)[0]).T.reshape(len(verts), len(lip), 3)
+    floor = region_error(unbounded, verts, rig.neutral, lip)["relative"]
+    jaw = BlendshapeRig(("jawOpen",), rig.neutral, rig.deltas[[rig.names.index("jawOpen")]])
+    jaw_err = region_error(jaw.synthesize(solve_blendshapes(verts, jaw, 30.0, vertex_weights=mouth_vertex_weights(
+        rig.neutral, rig.faces)).weights), verts, rig.neutral, lip)["relative"]
+    assert floor <= err["relative"] <= 3.0 * floor  # measured 2.1-2.2x with two default models
+    assert err["relative"] < 0.5 * jaw_err
     m = viseme_means(sol.weights, rig.names,
                      frame_visemes([(p.symbol, p.start, p.end) for p in utt.phones], len(verts), 30.0))
     assert m["open"]["jawOpen"] > 1.5 * max(m["bilabial"]["jawOpen"], m["rounded"]["jawOpen"])
-    assert m["bilabial"]["closure"] > m["open"]["closure"]
+    # p/b/m: the lips part less than on open vowels (the closure ratio is ill-conditioned when jawOpen ~ 0 there)
+    assert m["bilabial"]["lip_opening"] < m["open"]["lip_opening"]
     assert m["rounded"]["mouthPucker"] >= m["open"]["mouthPucker"]
