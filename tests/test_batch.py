@@ -56,3 +56,14 @@ def test_batch_input_errors(tmp_path):
         batch.audio_files(tmp_path)
     with pytest.raises(ConfigError, match="no such folder or list file"):
         batch.audio_files(tmp_path / "missing")
+
+
+def test_batch_passes_every_alignment_option_to_the_one_face_preparation(tmp_path, face, tiny_model_dir,
+                                                                          monkeypatch):  # noqa: F811
+    sf.write(tmp_path / "c.wav", voiced_tone(0.5), 16000)
+    seen = {}
+    real = batch.prepare_face
+    monkeypatch.setattr(batch, "prepare_face", lambda mesh, **k: seen.update(k) or real(mesh, **k))
+    lm = np.arange(68)  # vertex ids; the tiny procedural face has more than 68 vertices
+    batch.animate_batch(face, [tmp_path / "c.wav"], tmp_path, model=tiny_model_dir, landmarks=lm, units="m")
+    assert seen["landmarks"] is lm and seen["units"] == "m"  # once silently dropped (landmarks)

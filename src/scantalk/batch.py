@@ -96,7 +96,8 @@ def animate_batch(
     if not out.is_dir():
         raise ConfigError(f"{out}: the batch output folder does not exist")
     plan = apply_threads(threads)
-    align_keys = ("scale", "units", "up", "forward", "transform", "auto_orient", "repair", "max_vertices")
+    align_keys = ("scale", "units", "up", "forward", "transform", "auto_orient", "landmarks", "repair",
+                  "max_vertices")
     face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
         mesh, fps=options.get("fps", 30.0), **{k: options.pop(k) for k in align_keys if k in options})
     for k in align_keys:
