@@ -32,6 +32,9 @@ import time
 from pathlib import Path
 from typing import Any
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import print_report  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANTALK_SHARED", REPO.parent / "shared"))
 MESHES = {
@@ -292,7 +295,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", type=Path, help="write the results here")
     ap.add_argument("--quick", action="store_true", help="5k mesh, one thread only")
     ap.add_argument("--case", help=argparse.SUPPRESS)
+    ap.add_argument("--report", type=Path, help="print the README section of a saved run and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args(argv)
+    if args.report:
+        return print_report(args.report, render, "model-benchmark", update=args.update_readme)
     if args.case:
         print(json.dumps(run_case(json.loads(args.case))))
         return 0
@@ -374,24 +381,47 @@ def _fmt(x: Any, spec: str = ".2f") -> str:
     return "-" if x is None else format(x, spec)
 
 
-def _print_table(r: dict[str, Any]) -> None:
-    print("| mesh | V | T | threads | ours s | RSS MB | dense baseline s | RSS MB | speed-up | decoder ms/frame "
-          "| audio s | default model s | train step s | train RSS MB | load |")
-    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
+def render(r: dict[str, Any]) -> str:
+    """The README section (markdown table, floor, targets) of one saved run."""
+    lines = ["| mesh | V | T | threads | ours s | RSS MB | dense baseline s | RSS MB | speed-up | decoder ms/frame "
+             "| audio s | default model s | train step s | train RSS MB | load |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for c in r["cases"]:
-        print(f"| {c['mesh']} | {c['vertices']} | {c['frames']} | {c['threads']} | {_fmt(c['ours_s'])} | "
-              f"{_fmt(c['ours_peak_rss_mb'], '.0f')} | {_fmt(c['baseline_s'])} | {_fmt(c['baseline_peak_rss_mb'], '.0f')} | "
-              f"{_fmt(c.get('speedup'), '.1f')} | {_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | "
-              f"{_fmt(c.get('default_s'))} | {_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
-              f"{_fmt(c.get('load_average'), '.1f')} |")
-    print(f"\ndecoder floor: {r['floor_gflop_per_frame']:.3f} GFLOP/frame (dense baseline "
-          f"{r['dense_baseline_gflop_per_frame']:.1f}); SGEMM {r['sgemm_gflops']} GFLOP/s -> floor "
-          f"{ {k: round(v, 2) for k, v in r['floor_ms_per_frame'].items()} } ms/frame")
+        lines.append(
+            f"| {c['mesh']} | {c['vertices']} | {c['frames']} | {c['threads']} | {_fmt(c['ours_s'])} | "
+            f"{_fmt(c['ours_peak_rss_mb'], '.0f')} | {_fmt(c.get('baseline_s'))} | "
+            f"{_fmt(c.get('baseline_peak_rss_mb'), '.0f')} | {_fmt(c.get('speedup'), '.1f')} | "
+            f"{_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | {_fmt(c.get('default_s'))} | "
+            f"{_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
+            f"{_fmt(c.get('load_average'), '.1f')} |")
+    floor_ms = {k: round(v, 1) for k, v in r["floor_ms_per_frame"].items()}
+    lines.append("")
+    lines.append(f"Decoder floor: {r['floor_gflop_per_frame']:.3f} GFLOP per frame (the dense baseline does "
+                 f"{r['dense_baseline_gflop_per_frame']:.1f}); at the measured SGEMM rate "
+                 f"({ {k: round(v) for k, v in r['sgemm_gflops'].items()} } GFLOP/s by threads) that is {floor_ms} ms per frame.")
     for c in r["cases"]:
         if "end_to_end_s" in c:
-            print(f"{c['mesh']} ({c['input_vertices']} -> {c['vertices']} v), {c['threads']} thread(s): repair "
-                  f"{c.get('repair_s', 0):.1f} s + operators {c['operators_s']:.1f} s + inference {c['ours_s']:.1f} s "
-                  f"= {c['end_to_end_s']:.1f} s, peak RSS {c['ours_peak_rss_mb']:.0f} MB")
+            lines.append(f"{c['mesh']} ({c['input_vertices']} -> {c['vertices']} v), {c['threads']} thread(s): repair "
+                         f"{c.get('repair_s', 0):.1f} s + operators {c['operators_s']:.1f} s + inference "
+                         f"{c['ours_s']:.1f} s = {c['end_to_end_s']:.1f} s, peak RSS {c['ours_peak_rss_mb']:.0f} MB.")
+    five = [c for c in r["cases"] if c["mesh"] == "FLAME_sample" and c["threads"] == 1]
+    if five:
+        c = five[0]
+        verdicts = []
+        for label, value, limit in (("HuBERT-base-sized model <= 1.5 s", c["ours_s"], 1.5),
+                                    ("default (Whisper tiny.en) model <= 0.6 s", c.get("default_s"), 0.6)):
+            if value is not None:
+                verdicts.append(f"{label}: {'met' if value <= limit else 'missed'} ({value:.2f} s)")
+        lines.append("")
+        lines.append(f"Targets (5,023 vertices, {c['frames']} frames, 1 thread): " + "; ".join(verdicts) + ".")
+    end = r.get("load_average_end")
+    lines.append(f"Load average {r['cases'][0].get('load_average', 0):.1f} at the start"
+                 + (f", {end[0]:.1f} at the end" if end else "") + " (1 min; 2 cores).")
+    return "\n".join(lines)
+
+
+def _print_table(r: dict[str, Any]) -> None:
+    print(render(r))
 
 
 if __name__ == "__main__":
