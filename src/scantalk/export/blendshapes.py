@@ -399,9 +399,9 @@ def write_gltf_rig(path: str | os.PathLike[str], rig: BlendshapeRig, *,
                    overwrite: bool = False) -> ExportResult:
     """Write a rig as a GLB / glTF: the neutral mesh with one named morph target per shape
     (weights 0, no animation), readable by :func:`read_gltf_rig`, Blender and game engines."""
-    import base64
-
     import pygltflib as g
+
+    from scantalk.export.gltf import save_gltf
 
     dest = Path(path)
     if dest.suffix.lower() not in (".glb", ".gltf"):
@@ -437,12 +437,5 @@ def write_gltf_rig(path: str | os.PathLike[str], rig: BlendshapeRig, *,
                    accessors=accessors, bufferViews=views)
     data = bytes(blob)
     with atomic_file(dest, overwrite=overwrite) as tmp:
-        if dest.suffix.lower() == ".glb":
-            gltf.buffers = [g.Buffer(byteLength=len(data))]
-            gltf.set_binary_blob(data)
-            gltf.save_binary(str(tmp))
-        else:
-            uri = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
-            gltf.buffers = [g.Buffer(byteLength=len(data), uri=uri)]
-            gltf.save_json(str(tmp))
+        save_gltf(gltf, data, tmp, binary=dest.suffix.lower() == ".glb")
     return ExportResult(dest, dest.suffix[1:].lower(), [dest], info={"shapes": len(rig.names)})

@@ -180,6 +180,21 @@ def default_max_error(vertices: np.ndarray, relative_error: float) -> float:
     return relative_error * diag if diag > 0 else 1e-9
 
 
+
+def save_gltf(gltf: Any, data: bytes, path: Path, *, binary: bool) -> None:
+    """Write a pygltflib document whose one buffer is ``data``: a .glb with the binary chunk, or a
+    .gltf with the buffer embedded as a base64 data URI."""
+    import pygltflib as g
+
+    if binary:
+        gltf.buffers = [g.Buffer(byteLength=len(data))]
+        gltf.set_binary_blob(data)
+        gltf.save_binary(str(path))
+    else:
+        uri = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
+        gltf.buffers = [g.Buffer(byteLength=len(data), uri=uri)]
+        gltf.save_json(str(path))
+
 def write_gltf(
     path: str | os.PathLike[str],
     anim: Animation,
@@ -312,14 +327,7 @@ def write_gltf(
             write_wav(tmp_wav, anim)
         files.append(sidecar)
     with atomic_file(dest, overwrite=overwrite) as tmp:
-        if binary:
-            gltf.buffers = [g.Buffer(byteLength=len(data))]
-            gltf.set_binary_blob(data)
-            gltf.save_binary(str(tmp))
-        else:
-            uri = "data:application/octet-stream;base64," + base64.b64encode(data).decode("ascii")
-            gltf.buffers = [g.Buffer(byteLength=len(data), uri=uri)]
-            gltf.save_json(str(tmp))
+        save_gltf(gltf, data, tmp, binary=binary)
     return ExportResult(dest, "glb" if binary else "gltf", files, notes=notes, info=info)
 
 
