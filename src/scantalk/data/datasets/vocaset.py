@@ -104,7 +104,7 @@ class VocasetOfficial(SequenceDataset):
     """
 
     format = "vocaset"
-    num_vertices = 5023
+    num_vertices = FLAME_VERTICES
     stored_fps = 60.0
 
     def __init__(
