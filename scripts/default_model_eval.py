@@ -49,7 +49,12 @@ SHORT_CLIPS = {
     "meshtalk_example_sentence": "meshtalk_example_sentence.wav",
     "scantalk_photo": "scantalk_photo.wav",
 }
-LONG_CLIPS: dict[str, str] = {}  # the LibriSpeech clips (13.9-16.8 s) did not fit this evaluation's CPU budget
+#: the LibriSpeech read speech (13.9-16.8 s each), on the two target meshes only (CPU budget)
+LONG_CLIPS = {
+    "librispeech_198-209-0000": "librispeech_198-209-0000.ogg",
+    "librispeech_3436-172162-0000": "librispeech_3436-172162-0000.ogg",
+    "librispeech_5703-47212-0000": "librispeech_5703-47212-0000.ogg",
+}
 
 
 def predict(model, template: np.ndarray, faces: np.ndarray, waveform: np.ndarray, fps: float = FPS) -> np.ndarray:

@@ -5,7 +5,8 @@ Stages (all by default, in order; each can be run alone with --stage):
 1. ``synth``: procedural talking faces on the three real topologies (VOCAset/FLAME, BIWI_6,
    Multiface neutral faces from ../shared) plus procedural heads, with the benchmark split
    (held-out voices, sentences, identities and unseen topologies).
-2. ``lowres``: the training split on decimated faces (1.5-2.5k vertices) with augmented speech,
+2. ``lowres``: the whole training split on decimated faces (1.5-2.5k vertices), each sentence twice
+   (clean and augmented speech),
    the validation subset at full resolution (``scripts/default_model_data.py``).
 3. ``train``: ``scantalk train configs/default_model.toml`` (frozen offline Whisper tiny.en; model
    selection on the validation split), from a small random last decoder layer (not zero).
@@ -55,8 +56,8 @@ def stage_synth(run: Path, sequences: int) -> None:
 def stage_lowres(run: Path) -> None:
     from default_model_data import build_lowres
 
-    split = json.loads((ROOT / "configs" / "default_model_train_split.json").read_text())["train"]
-    s = build_lowres(run / "data", run / "lowres", copies=2, val_sequences=VAL_SEQUENCES, train_list=split)
+    # every training sentence, both copies (clean and degraded audio): 1,080 items per epoch
+    s = build_lowres(run / "data", run / "lowres", copies=2, per_epoch=2, val_sequences=VAL_SEQUENCES)
     print(f"lowres: {len(s['splits']['train'])} training, {len(s['splits']['val'])} validation sequences")
 
 

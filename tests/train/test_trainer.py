@@ -277,6 +277,30 @@ def test_cli_overrides_reach_the_config(tiny, tmp_path: Path) -> None:
     assert train_main([str(cfg_path), "--out", str(tmp_path / "missing"), "--resume"]) == 1
 
 
+def test_cli_threads_are_applied(tiny, tmp_path: Path, monkeypatch) -> None:
+    import os
+
+    import torch
+
+    from scantalk.cli.train import main as train_main
+    from scantalk.runtime import THREAD_VARS
+
+    for var in THREAD_VARS:  # restored after the test (apply_threads sets them for child processes)
+        monkeypatch.setenv(var, os.environ.get(var, ""))
+    root, info = tiny
+    cfg_path = tmp_path / "c.json"
+    cfg_path.write_text(json.dumps(tiny_train_config(root, info, epochs=1, val_every=0)))
+    before = torch.get_num_threads()
+    try:
+        torch.set_num_threads(2)
+        rc = train_main([str(cfg_path), "--out", str(tmp_path / "run"), "--max-steps", "1", "--threads", "1",
+                         "--no-progress", "--quiet"])
+        assert rc == 0
+        assert torch.get_num_threads() == 1  # the trainer ran with the requested pool, not torch's default
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_dataloader_workers_give_the_same_training(tiny, tmp_path: Path) -> None:
     root, info = tiny
     runs = []

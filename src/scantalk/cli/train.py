@@ -73,6 +73,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> argparse.ArgumentParse
     p.add_argument("--no-progress", action="store_true", help="no progress bars (train.progress = false)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON on stdout at the end")
     p.add_argument("--quiet", action="store_true", help="only warnings and errors on the terminal")
+    p.add_argument("--threads", type=int, default=None, metavar="N",
+                   help="torch/BLAS threads of each training process (default: $SCANTALK_THREADS, else the free "
+                        "cores = usable cores minus the load average, at least 1; under torchrun: the usable "
+                        "cores divided by the processes)")
     return p
 
 
@@ -92,9 +96,18 @@ def _overrides(args: argparse.Namespace) -> list[str]:
 
 def run(args: argparse.Namespace) -> int:
     """Run the training; returns 0 on success."""
+    import os
+
+    from scantalk.runtime import apply_threads, available_cores
     from scantalk.train.config import load_config
     from scantalk.train.trainer import train
 
+    requested = args.threads
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if requested is None and not os.environ.get("SCANTALK_THREADS", "").strip() and world > 1:
+        requested = max(1, available_cores() // world)  # torchrun: share the cores between the processes
+    plan = apply_threads(requested)
+    logging.getLogger(__name__).info("threads: %d (%s)", plan.threads, plan.source)
     if args.quiet:
         logging.getLogger().setLevel(logging.WARNING)
     cfg = load_config(args.config, _overrides(args))
@@ -112,8 +125,6 @@ def run(args: argparse.Namespace) -> int:
         "best_checkpoint": str(result.best_checkpoint) if result.best_checkpoint else None,
         "skipped": result.skipped,
     }
-    import os
-
     if int(os.environ.get("RANK", "0")) == 0:
         if args.json:
             print(json.dumps(summary, indent=1))
