@@ -126,6 +126,15 @@ def _procedural_table(q: dict) -> list[str]:
     return rows
 
 
+def _clips_scored(q: dict) -> str:
+    """Which real clips each mesh was scored on (from quality.json)."""
+    by_clips: dict[tuple[str, ...], list[str]] = {}
+    for mesh, r in q["real_speech"].items():
+        by_clips.setdefault(tuple(r["clips"]), []).append(mesh)
+    parts = [f"{', '.join(meshes)}: {len(clips)} clip(s) ({', '.join(clips)})" for clips, meshes in by_clips.items()]
+    return "Clips scored: " + "; ".join(parts) + "."
+
+
 def _lipsync_table(q: dict) -> list[str]:
     rows = ["| mesh (lips) | clips | output | opening mm | opening / mouth width | closure (chance) | r_speech (chance) |",
             "|---|---|---|---|---|---|---|"]
@@ -204,7 +213,7 @@ def card_markdown(q: dict, config: dict) -> str:
         "closure: share of p/b/m whose minimum gap is within max(1 mm, 25 % of the opening) of rest; r_speech: Pearson r of "
         "the gap with the phones' opening profile over speech frames only; chance: the same output circularly shifted "
         "by 0.5 s .. T-0.5 s. Inner lips: the mouth-opening loop; outer: lip bulges above and below the lip line. "
-        "The LibriSpeech clips (aligned in ../shared) were not scored in this run: they did not fit its CPU budget.", "",
+        _clips_scored(q), "",
         *_lipsync_table(q), "",
         "## Held-out procedural sequences", "",
         "Test voices, sentences and identities, seen and unseen topologies (mm / mm^2; LVE over the lip region; baselines: "

@@ -126,6 +126,21 @@ def test_stillness_loss_only_counts_vertices_the_ground_truth_keeps_still() -> N
     assert float(stillness_loss(pred, target, template, 1e-4)) == pytest.approx(0.003**2 / 6, rel=1e-5)
 
 
+def test_stillness_peak_term_sees_a_few_drifting_border_vertices() -> None:
+    from scantalk.train.losses import LossWeights, stillness_loss
+
+    template = torch.zeros(200, 3)
+    target = template.expand(4, 200, 3).clone()
+    pred = target.clone()
+    pred[2, :2, 1] = 0.004  # two of 200 still vertices (a border) jump by 4 mm in one frame
+    mean_only = float(stillness_loss(pred, target, template, 1e-4))
+    with_peak = float(stillness_loss(pred, target, template, 1e-4, peak=0.01))
+    assert mean_only == pytest.approx(2 * 0.004**2 / (200 * 4 * 3), rel=1e-5)  # diluted 1/1200
+    assert with_peak - mean_only == pytest.approx(0.004**2, rel=1e-5)  # the worst 1 % = those two, undiluted
+    with pytest.raises(Exception, match="still_peak"):
+        LossWeights(still=1.0, still_peak=1.5)
+
+
 def test_new_terms_need_the_template() -> None:
     p, g = _pair()
     with pytest.raises(ConfigError, match="template"):

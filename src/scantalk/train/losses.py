@@ -18,7 +18,9 @@ vertex positions are passed, as long as both tensors are of the same kind.
   its MSE over frames plus the squared difference of its standard deviation over time
   (an output that hardly moves pays for every millimetre of missing amplitude).
 * :func:`stillness_loss` -- the MSE of the predicted displacement on the vertices that the
-  ground truth keeps still in this window (upper head, neck, open-mesh borders).
+  ground truth keeps still in this window (upper head, neck, open-mesh borders), plus, when
+  ``still_peak > 0``, the mean peak squared displacement of the worst ``still_peak`` share of
+  them (a mean over thousands of still vertices hardly sees a few drifting border vertices).
 
 :func:`scantalk_loss` combines them with the weights of :class:`LossWeights`:
 ``total = mse * L_mse + lip * L_lip + velocity * L_vel + lip_gap * L_gap + still * L_still``.
@@ -59,6 +61,9 @@ class LossWeights:
             0 = off).
         still_threshold: a vertex counts as still when its ground-truth displacement stays
             below this in the whole window (metres).
+        still_peak: share (0..1) of the still vertices, those with the largest peak predicted
+            displacement over the window, whose mean peak squared displacement is added to the
+            stillness term (0 = off).
     """
 
     mse: float = 1.0
@@ -67,13 +72,16 @@ class LossWeights:
     lip_gap: float = 0.0
     still: float = 0.0
     still_threshold: float = 1e-4
+    still_peak: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("mse", "lip", "velocity", "lip_gap", "still", "still_threshold"):
+        for name in ("mse", "lip", "velocity", "lip_gap", "still", "still_threshold", "still_peak"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not value >= 0.0:
                 raise ConfigError(f"loss weight {name!r} must be a number >= 0, got {value!r}")
             object.__setattr__(self, name, float(value))
+        if self.still_peak > 1.0:
+            raise ConfigError(f"loss weight 'still_peak' is a share of the still vertices (0..1), got {self.still_peak!r}")
         if self.mse == 0.0 and self.lip == 0.0 and self.velocity == 0.0:
             raise ConfigError("all loss weights are 0: set at least one of mse, lip, velocity > 0")
 
@@ -183,8 +191,9 @@ def lip_gap_loss(pred: torch.Tensor, target: torch.Tensor, upper_idx: torch.Tens
     return loss
 
 
-def stillness_loss(pred: torch.Tensor, target: torch.Tensor, template: torch.Tensor, threshold: float) -> torch.Tensor:
-    """MSE of the predicted displacement on the vertices the ground truth keeps still.
+def stillness_loss(pred: torch.Tensor, target: torch.Tensor, template: torch.Tensor, threshold: float,
+                   peak: float = 0.0) -> torch.Tensor:
+    """MSE of the predicted displacement on the vertices the ground truth keeps still (+ their worst peaks).
 
     A vertex is still when its ground-truth displacement from ``template`` stays below
     ``threshold`` (metres) in every frame of the window. Returns 0 (with a zero gradient) when
@@ -194,6 +203,8 @@ def stillness_loss(pred: torch.Tensor, target: torch.Tensor, template: torch.Ten
         pred, target: (T, V, 3), metres (absolute positions).
         template: (V, 3) neutral face, metres.
         threshold: metres.
+        peak: share (0..1) of the still vertices with the largest peak squared displacement over
+            the frames whose mean peak is added (0 = only the MSE).
 
     Returns:
         A scalar tensor in m^2.
@@ -205,7 +216,12 @@ def stillness_loss(pred: torch.Tensor, target: torch.Tensor, template: torch.Ten
         return (pred * 0.0).sum()
     disp = pred - template
     w = still.to(pred.dtype).unsqueeze(-2).unsqueeze(-1)  # broadcast over frames and coordinates
-    return (disp**2 * w).sum() / (w.sum() * pred.shape[-3] * 3)
+    loss = (disp**2 * w).sum() / (w.sum() * pred.shape[-3] * 3)
+    if peak > 0.0:
+        peaks = (disp**2).sum(-1).amax(dim=-2)[still]  # (S,) worst frame of each still vertex, m^2
+        k = max(1, int(round(peak * peaks.numel())))
+        loss = loss + torch.topk(peaks, k).values.mean()
+    return loss
 
 
 def scantalk_loss(
@@ -260,7 +276,7 @@ def scantalk_loss(
             total = total + weights.lip_gap * term
             parts["lip_gap"] = float(term.detach())
     if weights.still > 0.0:
-        term = stillness_loss(pred, target, template, weights.still_threshold)
+        term = stillness_loss(pred, target, template, weights.still_threshold, weights.still_peak)
         total = total + weights.still * term
         parts["still"] = float(term.detach())
     parts["loss"] = float(total.detach())
