@@ -96,6 +96,19 @@ def test_max_steps_stops_and_resume_continues(tiny, tmp_path: Path) -> None:
     assert second.step == 6 and second.epoch == 1
 
 
+def test_resume_with_another_best_metric_starts_a_new_record(tiny, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    first = train(_cfg(tiny, epochs=1, val_every=1, best_metric="val_loss"), out)
+    assert first.best_metric_name == "val_loss" and first.best_metric is not None
+    # the old record (a loss in m^2, ~1e-6) must not block the new metric (MVE in m, ~1e-3)
+    second = train(_cfg(tiny, epochs=2, val_every=1, best_metric="mve"), out, resume=True)
+    assert second.best_metric_name == "mve"
+    mve = [h["mve"] for h in second.history if "mve" in h]
+    assert second.best_metric == pytest.approx(mve[-1])  # the epoch validated after the switch
+    meta = json.loads((out / "checkpoints" / "best" / "trainer_state.json").read_text())
+    assert meta["best_metric_name"] == "mve" and meta["step"] == second.step
+
+
 def test_frozen_encoder_trains_the_rest_and_saves_a_full_model(tiny, tmp_path: Path) -> None:
     from scantalk.nn.checkpoint import load_model
 

@@ -162,6 +162,11 @@ def load_last(trainer: Trainer) -> bool:
     trainer.step = int(meta["step"])
     trainer.micro_step = int(meta["micro_step"])
     trainer.best_metric = meta.get("best_metric")
+    if meta.get("best_metric_name", trainer.cfg.train.best_metric) != trainer.cfg.train.best_metric:
+        # a value of another metric cannot be compared with the new one: the next validation sets it
+        log.warning("%s: best checkpoint was selected by %s, the config now selects by %s: the next validation "
+                    "starts the new record", path, meta.get("best_metric_name"), trainer.cfg.train.best_metric)
+        trainer.best_metric = None
     trainer.history = list(meta.get("history", []))
     trainer.skipped = list(meta.get("skipped", []))
     trainer.epoch_sums = {k: float(v) for k, v in dict(meta.get("epoch_sums", {})).items()}
