@@ -213,7 +213,7 @@ def card_markdown(q: dict, config: dict) -> str:
         "closure: share of p/b/m whose minimum gap is within max(1 mm, 25 % of the opening) of rest; r_speech: Pearson r of "
         "the gap with the phones' opening profile over speech frames only; chance: the same output circularly shifted "
         "by 0.5 s .. T-0.5 s. Inner lips: the mouth-opening loop; outer: lip bulges above and below the lip line. "
-        _clips_scored(q), "",
+        + _clips_scored(q), "",
         *_lipsync_table(q), "",
         "## Held-out procedural sequences", "",
         "Test voices, sentences and identities, seen and unseen topologies (mm / mm^2; LVE over the lip region; baselines: "

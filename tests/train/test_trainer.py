@@ -109,6 +109,29 @@ def test_resume_with_another_best_metric_starts_a_new_record(tiny, tmp_path: Pat
     assert meta["best_metric_name"] == "mve" and meta["step"] == second.step
 
 
+def test_lr_schedule_is_followed_and_a_resume_takes_the_config_s_rates(tiny, tmp_path: Path) -> None:
+    from scantalk.train.config import OptimConfig
+
+    assert [OptimConfig(lr=1e-3, lr_steps=((2, 3e-4), (4, 1e-4))).lr_at(k) for k in range(6)] == \
+        [1e-3, 1e-3, 3e-4, 3e-4, 1e-4, 1e-4]
+    with pytest.raises(ConfigError, match="lr_steps"):
+        OptimConfig(lr_steps=((4, 1e-4), (2, 3e-4)))
+    root, info = tiny
+    out = tmp_path / "run"
+
+    def cfg(**optim):
+        data = tiny_train_config(root, info, epochs=1, val_every=0, max_steps=4)
+        data["optim"] = {**data["optim"], **optim}
+        return config_from_dict(data)
+
+    train(cfg(lr=3e-3), out)  # 4 steps at 3e-3
+    train(config_from_dict({**tiny_train_config(root, info, epochs=2, val_every=0, max_steps=6),
+                            "optim": {"lr": 3e-3, "lr_steps": [[5, 1e-4]]}}), out, resume=True)
+    rows = [r for r in csv.DictReader((out / "log.csv").open()) if r.get("key") == "lr"]
+    lrs = {int(r["step"]): float(r["value"]) for r in rows}
+    assert lrs[4] == pytest.approx(3e-3) and lrs[5] == pytest.approx(3e-3) and lrs[6] == pytest.approx(1e-4)
+
+
 def test_frozen_encoder_trains_the_rest_and_saves_a_full_model(tiny, tmp_path: Path) -> None:
     from scantalk.nn.checkpoint import load_model
 

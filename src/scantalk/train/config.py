@@ -167,6 +167,9 @@ class OptimConfig:
         frame_chunk: decode the frames in chunks of this many under activation
             checkpointing, to bound training memory on long sequences or big meshes
             (0 = all frames at once). Exact: the loss and gradients do not change.
+        lr_steps: a piecewise-constant schedule, ``[[step, lr], ...]`` with increasing steps:
+            from optimiser step ``step`` on the learning rate is ``lr`` (before the first
+            entry it is ``lr``). Applied at every step, so a resumed run follows the config.
     """
 
     lr: float = 1e-4
@@ -175,10 +178,16 @@ class OptimConfig:
     grad_clip: float = 1.0
     accumulate: int = 1
     frame_chunk: int = 0
+    lr_steps: tuple[tuple[int, float], ...] = ()
 
     def __post_init__(self) -> None:
         if not (self.lr > 0 and math.isfinite(self.lr)):
             raise ConfigError(f"optim.lr must be > 0, got {self.lr}")
+        steps = [int(s) for s, _ in self.lr_steps]
+        if any(s < 0 for s in steps) or steps != sorted(set(steps)):
+            raise ConfigError(f"optim.lr_steps must have increasing steps >= 0, got {list(self.lr_steps)}")
+        if not all(lr > 0 and math.isfinite(lr) for _, lr in self.lr_steps):
+            raise ConfigError(f"optim.lr_steps learning rates must be > 0, got {list(self.lr_steps)}")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ConfigError(f"optim.betas must be two numbers in [0, 1), got {self.betas}")
         if self.weight_decay < 0:
@@ -189,6 +198,14 @@ class OptimConfig:
             raise ConfigError(f"optim.accumulate must be >= 1, got {self.accumulate}")
         if self.frame_chunk < 0:
             raise ConfigError(f"optim.frame_chunk must be >= 0, got {self.frame_chunk}")
+
+    def lr_at(self, step: int) -> float:
+        """The learning rate of optimiser step ``step`` (0-based count of steps already taken)."""
+        lr = self.lr
+        for start, value in self.lr_steps:
+            if step >= start:
+                lr = float(value)
+        return lr
 
 
 @dataclass(frozen=True)

@@ -351,7 +351,7 @@ class Trainer:
                 pending = 0
                 gnorm = self._optimizer_step()
                 if weight > 0:
-                    self.log.write(self._rows("train", {**parts, "grad_norm": gnorm, "lr": cfg.optim.lr},
+                    self.log.write(self._rows("train", {**parts, "grad_norm": gnorm, "lr": cfg.optim.lr_at(self.step - 1)},
                                               dataset=sample["dataset"], sequence=sample["name"]))
                 self._after_step()
         if bar is not None:
@@ -368,6 +368,9 @@ class Trainer:
         """
         clip = self.cfg.optim.grad_clip
         gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip if clip > 0 else float("inf")))
+        lr = self.cfg.optim.lr_at(self.step)
+        for group in self.optimizer.param_groups:  # the config's schedule, also after a resume
+            group["lr"] = lr
         if math.isfinite(gnorm):
             self.optimizer.step()
         else:
