@@ -149,9 +149,13 @@ def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
         rot_err = rotation_angle_deg(al.rotation, r_true)
         scale_err = abs(al.scale / s_true - 1.0)
         ok = rot_err <= ROT_TOL_DEG and scale_err <= SCALE_TOL
+        pose = res.pose or {}
         rows.append({"kind": kind, "rot_err_deg": rot_err, "scale_err": scale_err, "ok": ok,
                      "confident": bool(res.confident), "confidence": float(res.confidence),
-                     "method": res.method, "seconds": sec})
+                     "method": res.method, "seconds": sec,
+                     "fit_rot_err_deg": rotation_angle_deg(np.asarray(pose["rotation"]), r_true) if pose else None,
+                     "fit_scale_err": abs(pose["scale"] / s_true - 1.0) if pose else None,
+                     "inliers": pose.get("inliers"), "margin_mm": 1000 * pose["margin"] if pose else None})
     return {"name": case["name"], "family": case["family"], "vertices": int(mesh.num_vertices),
             "scale_ref": "known units" if case["s0"] is not None else "self",
             "rotation_ref": "self" if case["frame"] == "fitted" else "known frame", "cases": rows,
@@ -289,6 +293,7 @@ def main() -> int:
     ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
     ap.add_argument("--merge-into", type=Path, default=None,
                     help="rerun only --only meshes and replace them in this earlier JSON (mouth/timing kept)")
+    ap.add_argument("--cases-only", action="store_true", help="skip the mouth checks and the timing (calibration)")
     a = ap.parse_args()
     if a.from_json:
         data = json.loads(a.from_json.read_text())
@@ -324,12 +329,15 @@ def main() -> int:
             old["meshes"], old["summary"] = merged, summarise(merged)
             old.setdefault("reruns", []).append({"meshes": sorted(names), "machine": data["machine"]})
             data = old
-        else:
+        elif not a.cases_only:
             data["mouth"], data["timing"] = mouth_checks(), timing()
         if a.json:
             from scantalk.atomic import atomic_write_text
 
             atomic_write_text(a.json, json.dumps(data, indent=1))
+    if "mouth" not in data:
+        print(json.dumps(data["summary"], indent=1))
+        return 0
     table = markdown(data)
     print(table)
     if a.update_readme:

@@ -50,7 +50,7 @@ def test_a_sphere_is_not_a_confident_face_and_the_warning_names_the_flags():
 
 
 def test_alignment_uses_the_fit_and_snaps_units_and_upright_rotations():
-    head = procedural_head(seed=2, resolution=2500)
+    head = procedural_head(seed=0, resolution=2500)  # sized like the reference: the unit is sure
     # z up, looking -y, millimetres: a common scanner export
     r = Rotation.from_euler("x", -90, degrees=True).as_matrix()
     user = 1000.0 * head.vertices @ r.T
@@ -128,3 +128,43 @@ def test_registered_faces_already_in_the_model_frame_are_left_upright(shared_fil
     t = estimate_alignment(mesh.vertices, mesh.faces).to_dict()["transform"]
     np.testing.assert_allclose(np.asarray(t["rotation"]), np.eye(3), atol=1e-9)  # these two Multiface fit ~10 deg off
     assert t["scale"] == 1.0
+
+
+@pytest.mark.parametrize("turn", [("z", 180), ("y", 180), ("x", 180)])
+def test_an_upside_down_or_turned_round_head_recovers_its_pose(turn):
+    # the symmetry plane leaves these half turns open: the fit must tell them apart, not pick one
+    head = procedural_head(seed=4, resolution=2500, triangulation="random")
+    r = Rotation.from_euler(turn[0], turn[1], degrees=True).as_matrix() @ Rotation.from_euler(
+        "xyz", [7, -11, 5], degrees=True).as_matrix()
+    user = 1000.0 * head.vertices @ r.T
+    fit = estimate_pose(user, head.faces)
+    assert rotation_angle_deg(fit.rotation, r.T) < 8.0
+    assert fit.confidence >= CONFIDENCE_THRESHOLD
+
+
+def test_a_featureless_symmetric_shape_is_not_a_confident_face():
+    # an egg is mirror-symmetric and has a "profile", but nothing tells its front from its back:
+    # the margin between its turned candidates is small and the fit must say it is unsure
+    v, f = icosphere(3, 1.0)
+    v = v * np.array([0.075, 0.11, 0.09]) * (1.0 + 0.25 * (v[:, 1:2] > 0))
+    fit = estimate_pose(v, f)
+    assert fit.confidence < CONFIDENCE_THRESHOLD
+    assert not estimate_alignment(v, f).confident
+
+
+def test_the_lip_contact_is_on_the_front_of_the_lips_not_inside_the_mouth():
+    head = procedural_head(seed=0, resolution=4000)
+    mouth = locate_mouth(head.vertices, head.faces)
+    ref = reference_face()
+    truth = 0.5 * (ref.landmark(62) + ref.landmark(66))  # the reference is this head (seed 0)
+    assert np.linalg.norm(mouth.lip_contact - truth) < 0.004
+    assert mouth.lip_contact[2] > head.vertices[mouth.loop, 2].mean() + 0.001  # in front of the opening rim
+
+
+def test_a_fitted_scale_that_only_roughly_matches_a_unit_is_reported_as_a_guess():
+    # a head 30 % larger than the reference face, in mm: the size says mm and the fit 24 % off it;
+    # the same as a reference-sized head scaled by 1.3: the unit is used but reported as a guess
+    head = procedural_head(seed=2, resolution=2500)
+    odd = estimate_alignment(1000.0 * head.vertices, head.faces)
+    assert odd.units == "mm" and odd.alignment.scale == pytest.approx(0.001) and not odd.confident
+    assert any("--units" in w for w in odd.warnings)

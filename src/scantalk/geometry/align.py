@@ -20,7 +20,9 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
    differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
    templates, already in the model frame, fit 8.6-10.6 degrees off); the scale is
    snapped to m / cm / mm when the fit and the size agree within a factor 1.4 (or the fit alone within 8 %);
-   otherwise the fitted scale is used as is (a face sized like the reference face);
+   otherwise the fitted scale is used as is (a face sized like the reference face). Unless the fit
+   and the unit agree within a factor 1.12 the result is reported as unsure (``confident`` False:
+   the pose is trusted, the size is a guess);
 4. otherwise the axes as given (``up``/``forward``; default y up, +z front), the units from the size
    (:func:`scantalk.geometry.face.guess_units`: an extent of 0.1-1 means metres, 10-100 cm,
    100-1000 mm) and, for an open mask whose mean normal points away from +z, that normal turned
@@ -218,12 +220,24 @@ def _explicit_scale(scale: float | None, units: str | None, steps: list[str]) ->
     return None
 
 
-def _fitted_units(fit_scale: float, extent_unit: UnitsGuess) -> tuple[str, float]:
-    """The unit when the fit and the size agree (within a factor 1.4: faces differ from the
-    reference that much), or when the fit alone is within 8 % of a unit; else the fitted scale."""
-    if extent_unit.scale_to_metres is not None and abs(np.log(fit_scale / extent_unit.scale_to_metres)) < np.log(1.4):
-        return extent_unit.unit, extent_unit.scale_to_metres
-    return snap_scale(fit_scale)
+#: a fitted scale within this factor of the unit the size suggests is taken to be that unit (faces
+#: differ from the reference face that much: BIWI's fit 26 % off); within :data:`_UNIT_SURE` of it,
+#: the unit is sure. Between the two the unit is still used, but reported as a guess: a mesh scaled
+#: by an arbitrary factor near a unit looks the same (pose benchmark)
+_UNIT_AGREEMENT = 1.4
+_UNIT_SURE = 1.12
+
+
+def _fitted_units(fit_scale: float, extent_unit: UnitsGuess) -> tuple[str, float, bool]:
+    """(unit, scale, sure): the unit the size suggests when the fit agrees within
+    :data:`_UNIT_AGREEMENT` (sure within :data:`_UNIT_SURE`), or the unit the fit alone is within
+    8 % of (sure); else ``("unknown", fitted scale, False)``."""
+    if extent_unit.scale_to_metres is not None:
+        off = abs(np.log(fit_scale / extent_unit.scale_to_metres))
+        if off < np.log(_UNIT_AGREEMENT):
+            return extent_unit.unit, extent_unit.scale_to_metres, bool(off < np.log(_UNIT_SURE))
+    unit, scale = snap_scale(fit_scale)
+    return unit, scale, unit != "unknown"
 
 
 def estimate_alignment(
@@ -366,10 +380,11 @@ def _from_axes(v: np.ndarray, faces: np.ndarray | None, given: tuple[str, float]
 
 def _from_fit(v: np.ndarray, fit: PoseFit, given: tuple[str, float] | None, extent_unit: UnitsGuess,
               recentre: bool | None, steps: list[str], warnings: list[str]) -> AlignmentResult:
+    sure = True
     if given is not None:
         unit_name, s = given
     else:
-        unit_name, s = _fitted_units(fit.scale, extent_unit)
+        unit_name, s, sure = _fitted_units(fit.scale, extent_unit)
         steps.append(f"fitted scale {fit.scale:.4g}" + (f": units {unit_name}" if unit_name != "unknown" else
                                                         " (no unit: the face is sized like the reference face)"))
     r = fit.rotation
@@ -390,7 +405,15 @@ def _from_fit(v: np.ndarray, fit: PoseFit, given: tuple[str, float] | None, exte
         if recentre is False:
             t = np.zeros(3)
         steps.append(f"moved by {np.round(t, 4).tolist()} m (the fitted nose tip on the reference's)")
-    return AlignmentResult(Alignment(s, r, t), unit_name, True, steps, warnings, confidence=fit.confidence,
+    confident = sure
+    if unit_name == "unknown" and not confident:
+        # the pose is trusted, the size is not: it is the reference face's, not a measured one
+        warnings.append(f"the fitted scale {fit.scale:.4g} fits no unit (m, cm, mm): the face was sized like "
+                        "the reference face; pass --units or --scale if you know them")
+    elif not confident:
+        warnings.append(f"units {unit_name} guessed from the size: the fitted face is "
+                        f"{100 * abs(fit.scale / s - 1):.0f} % off that size; pass --units or --scale if wrong")
+    return AlignmentResult(Alignment(s, r, t), unit_name, confident, steps, warnings, confidence=fit.confidence,
                            method=fit.method, pose=fit.to_dict())
 
 
@@ -421,7 +444,7 @@ def _from_landmarks(v: np.ndarray, landmarks: np.ndarray, landmark_ids: np.ndarr
     if given is not None:
         unit_name, s = given
     else:
-        unit_name, s = _fitted_units(s_fit, extent_unit)
+        unit_name, s, _ = _fitted_units(s_fit, extent_unit)
     anchor = ((reference_face().nose_tip - t) @ r) / s_fit
     t = reference_face().nose_tip - s * r @ anchor
     steps.append(f"fitted {int(np.isin(landmark_ids, reference_face().landmark_ids).sum())} landmarks "

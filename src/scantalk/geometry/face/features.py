@@ -29,6 +29,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from scantalk.errors import MeshError
+from scantalk.geometry.face.surface import plane_section
 from scantalk.geometry.topology import boundary_loops
 
 __all__ = [
@@ -139,14 +140,16 @@ def face_likeness(model_vertices: np.ndarray) -> dict[str, float | bool]:
     return {"nose_prominence_m": best, "looks_like_face": bool(best > 0.015)}
 
 
-def mouth_opening_loop(vertices: np.ndarray, faces: np.ndarray, nose: np.ndarray | None = None
-                       ) -> np.ndarray | None:
-    """The boundary loop (ordered vertex ids) that is the mouth opening, or None (see the module docstring)."""
+def mouth_opening_loop(vertices: np.ndarray, faces: np.ndarray, nose: np.ndarray | None = None, *,
+                       loops: list[np.ndarray] | None = None) -> np.ndarray | None:
+    """The boundary loop (ordered vertex ids) that is the mouth opening, or None (see the module docstring).
+
+    ``loops``: the mesh's boundary loops when already known (they do not depend on the pose)."""
     v = np.asarray(vertices, dtype=np.float64)
     nose = nose_tip(v) if nose is None else nose
     expected = nose + np.array([0.0, -0.035, -0.015])
     best: tuple[float, np.ndarray] | None = None
-    for loop in boundary_loops(faces):
+    for loop in boundary_loops(faces) if loops is None else loops:
         if len(loop) < 6:
             continue
         p = v[loop]
@@ -158,7 +161,7 @@ def mouth_opening_loop(vertices: np.ndarray, faces: np.ndarray, nose: np.ndarray
             continue
         if abs(c[0] - nose[0]) > max(0.2 * w, 0.006) or not (_BELOW_NOSE_M[0] <= below <= _BELOW_NOSE_M[1]):
             continue
-        if c[2] < nose[2] - 0.07:
+        if not nose[2] - 0.07 <= c[2] <= nose[2] + 0.005:  # the lips never stand in front of the nose tip
             continue
         score = -float(np.linalg.norm((c - expected) * np.array([1.0, 1.0, 0.3])))
         if best is None or score > best[0]:
@@ -225,11 +228,7 @@ def locate_mouth(vertices: np.ndarray, faces: np.ndarray | None, landmarks68: np
         centre[2] = max(v[upper, 2].max(), v[lower, 2].max())
         # where the lips meet, seen from the front: the front-most surface at the mouth's centre
         # (FLAME's opening loop lies inside the mouth, behind rolled-in lips)
-        contact = centre.copy()
-        near = (np.abs(v[:, 0] - centre[0]) < 0.004) & (np.abs(v[:, 1] - centre[1]) < 0.004)
-        near &= v[:, 2] < centre[2] + 0.03
-        if near.any():
-            contact[2] = max(centre[2], float(v[near, 2].max()))
+        contact = _midline_contact(v, faces, centre, nose)
         hw = 0.5 * float(v[corners[1], 0] - v[corners[0], 0])
         return MouthFrame(centre, hw, corners, upper, lower, True, "opening", loop, contact)
     if landmarks68 is not None:
@@ -253,6 +252,47 @@ def locate_mouth(vertices: np.ndarray, faces: np.ndarray | None, landmarks68: np
     hw = 0.025
     centre = np.array([nose[0], float(np.median(v[line, 1])), float(v[line, 2].max())])
     return MouthFrame(centre, hw, (int(line[0]), int(line[-1])), line[1:-1], line[1:-1], False, "lip-line")
+
+
+def _midline_contact(v: np.ndarray, faces: np.ndarray, centre: np.ndarray, nose: np.ndarray,
+                     reach: float = 0.012, bin_m: float = 0.0005) -> np.ndarray:
+    """Where the lips meet on the midline, seen from the front, near an opening loop's ``centre``.
+
+    The surface's section by the plane x = centre x gives the front-most depth z(y) within
+    ``reach`` of the loop's height; the contact is the deepest point of that profile between the
+    upper and the lower lip's bulges (an open mouth: the gap between them). The opening loop itself
+    can lie well behind and below it (FLAME's lips roll into the mouth)."""
+    sec = plane_section(v, faces, np.array([1.0, 0.0, 0.0]), float(centre[0]), bin_m)
+    sec = sec[(np.abs(sec[:, 1] - centre[1]) < reach + 0.006) & (sec[:, 2] > nose[2] - 0.05) & (sec[:, 2] < nose[2])]
+    fallback = np.array([centre[0], centre[1], centre[2]])
+    if len(sec) < 10:
+        return fallback
+    edges = np.arange(centre[1] - reach - 0.006, centre[1] + reach + 0.006 + 1e-9, bin_m)
+    b = np.clip(np.digitize(sec[:, 1], edges) - 1, 0, len(edges) - 2)
+    prof = np.full(len(edges) - 1, -np.inf)
+    np.maximum.at(prof, b, sec[:, 2])
+    yc = 0.5 * (edges[:-1] + edges[1:])
+    ok = np.isfinite(prof)
+    if ok.sum() < 6:
+        return fallback
+    prof = np.interp(yc, yc[ok], prof[ok])
+    smooth = np.convolve(np.pad(prof, 2, mode="edge"), np.ones(5) / 5, mode="valid")
+    peaks = np.flatnonzero((smooth[1:-1] >= smooth[:-2]) & (smooth[1:-1] > smooth[2:])) + 1
+    # adjacent bulges at least 3 mm apart; of the grooves between them, the one nearest the loop's height
+    best: tuple[float, int] | None = None
+    for a, b in zip(peaks[:-1], peaks[1:]):
+        if (b - a) * bin_m < 0.003:
+            continue
+        k = a + int(np.argmin(smooth[a:b + 1]))
+        if abs(yc[k] - centre[1]) > reach:
+            continue
+        dist = abs(yc[k] - centre[1])
+        if best is None or dist < best[0]:
+            best = (dist, k)
+    if best is None:
+        return fallback
+    k = best[1]
+    return np.array([centre[0], yc[k], max(float(prof[k]), float(centre[2]))])
 
 
 def lip_line(v: np.ndarray, nose: np.ndarray, half_width: float = 0.025, columns: int = 9) -> np.ndarray | None:

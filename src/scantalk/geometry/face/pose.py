@@ -33,9 +33,11 @@ from scipy.ndimage import distance_transform_edt
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
+from scantalk.geometry.face.features import face_likeness, mouth_opening_loop
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.surface import plane_section, sample_surface
 from scantalk.geometry.face.units import guess_units
+from scantalk.geometry.topology import boundary_loops
 
 __all__ = ["CONFIDENCE_THRESHOLD", "PoseFit", "estimate_pose", "fit_landmarks", "rotation_angle_deg"]
 
@@ -45,6 +47,21 @@ _SAMPLES = 4000
 _INLIER_M = 0.006      # a reference point within 6 mm of the surface is an inlier
 _TRUNC_M = 0.015       # residuals are truncated here when scoring (m, reference frame)
 _PROFILE_TRUNC_M = 0.006
+#: confidence ramps (calibrated on the pose benchmark, seed 1; see benchmarks/align.py): the inlier
+#: share from 0 to 1 between these, the margin up to this
+_CONF_INLIERS = (0.35, 0.65)
+_CONF_MARGIN_M = 0.001
+_MOUTH_BONUS_M = 0.001  # a mouth opening below the fitted nose counts as this much less cost
+_NOSE_PENALTY_M = 0.0015  # no nose standing out of the cheeks costs this much more
+
+
+def _turn(axis: str, deg: float) -> np.ndarray:
+    return Rotation.from_euler(axis, deg, degrees=True).as_matrix()
+
+
+#: model-frame turns about the reference nose tip tried on the best hypotheses (see estimate_pose)
+_VARIANTS = [("upside-down", _turn("z", 180)), ("turned-round", _turn("y", 180)), ("head-over", _turn("x", 180)),
+             ("pitch+30", _turn("x", 30)), ("pitch-30", _turn("x", -30))]
 
 
 @dataclass(frozen=True)
@@ -335,20 +352,19 @@ def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray)
     return 0.5 * (float(np.minimum(df, _TRUNC_M).mean()) + back), float(inl.mean()), rms
 
 
-def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
-    from scantalk.geometry.face.features import mouth_opening_loop
-
+def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, loops: list[np.ndarray], c0: np.ndarray, r0: float,
+                          fit: tuple) -> bool:
     _, s, r, t = fit[:4]
     model = (s / r0) * (v - c0) @ r.T + t
-    return mouth_opening_loop(model, f, reference_face().nose_tip) is not None
+    return mouth_opening_loop(model, f, reference_face().nose_tip, loops=loops) is not None
 
 
-def _confidence(inliers: float, margin: float) -> float:
-    # measured on the pose benchmark: right fits have 60-100 % inliers and a margin of
-    # 1-4 mm; wrong ones under 45 % or a margin under 0.5 mm
-    a = np.clip((inliers - 0.35) / 0.3, 0.0, 1.0)
-    b = np.clip(margin / 0.001, 0.0, 1.0)
-    return float(a * b)
+def _confidence(inliers: float, margin: float, prominence: float) -> float:
+    """0-1 from the inlier share, the margin over the best distinct alternative and the nose."""
+    a = np.clip((inliers - _CONF_INLIERS[0]) / (_CONF_INLIERS[1] - _CONF_INLIERS[0]), 0.0, 1.0)
+    b = np.clip(margin / _CONF_MARGIN_M, 0.0, 1.0)
+    c = np.clip((prominence - 0.01) / 0.01, 0.0, 1.0)
+    return float(a * b * c)
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -401,13 +417,17 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         front = x[np.argmax(x[:, 2])]
         inits.append((s_m, np.eye(3), units.scale_to_metres * c0, "kept+icp"))
         inits.append((s_m, np.eye(3), nose_guess - s_m * front, "kept+icp"))
-    coarse = []
-    for s, r, t, method in inits:
-        s, r, t = _icp(x, tree, s, r, t, iters=4, sub=200)
-        coarse.append((_score(x, tree, s, r, t)[0], s, r, t, method))
+    coarse = [_coarse(x, tree, s, r, t, method) for s, r, t, method in inits]
+    coarse.sort(key=lambda q: q[0])
+    # the symmetry plane fixes the face only up to a turn about the model x axis and a half turn
+    # that mirrors it (front/back, up/down): start ICP from those variants of the best hypotheses too
+    nose = reference_face().nose_tip
+    for _, s, r, t, method in _distinct(coarse, 3):
+        for name, flip in _VARIANTS:
+            coarse.append(_coarse(x, tree, s, flip @ r, flip @ (t - nose) + nose, f"{method}+{name}"))
     coarse.sort(key=lambda q: q[0])
     fits = []
-    for _, s, r, t, method in coarse[:4]:
+    for _, s, r, t, method in _distinct(coarse, 5):
         s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
@@ -415,27 +435,17 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         return PoseFit(1.0, np.eye(3), np.zeros(3), 0.0, 0.0, float("inf"), 0.0, 1.0, "no-section",
                        seconds=time.perf_counter() - t0)
     fits.sort(key=lambda q: q[0])
-    best = fits[0]
-    # the face upside down (half a turn about the viewing axis through the nose) is the commonest
-    # near-tie: fit it explicitly, keep the better of the two and count it in the margin
-    flip = np.diag([-1.0, -1.0, 1.0])
-    nose = reference_face().nose_tip
-    s_f, r_f, t_f = _icp(x, tree, best[1], flip @ best[2], flip @ (best[3] - nose) + nose, iters=10, sub=400)
-    cost_f, inl_f, rms_f = _score(x, tree, s_f, r_f, t_f)
-    flipped = (cost_f, s_f, r_f, t_f, inl_f, rms_f, best[6] + "+flip")
-    mouth_cue = None
-    if f is not None:
-        # a mouth opening below the nose breaks the tie: upside down, none is there
-        up_ok, flip_ok = (_has_mouth_below_nose(v, f, c0, r0, q) for q in (best, flipped))
-        if up_ok != flip_ok:
-            mouth_cue = best if up_ok else flipped
-    fits.append(flipped)
-    fits.sort(key=lambda q: q[0])
-    best = fits[0] if mouth_cue is None else mouth_cue
-    others = [q[0] for q in fits if rotation_angle_deg(q[2], best[2]) > 30.0 and mouth_cue is None]
-    others += [q[0] for q in coarse[4:] if rotation_angle_deg(q[2], best[2]) > 30.0
-               and rotation_angle_deg(q[2], flip @ best[2]) > 30.0]
-    margin = (min(others) - best[0]) if others else _TRUNC_M
+    loops = [lp for lp in boundary_loops(f) if len(lp) >= 6] if f is not None else []
+    best = _best_by_cues(fits, x, v, f, loops, c0, r0)[0]
+    # the turns of the best fit (upside down, turned round, head over) are the commonest near-ties:
+    # fit each explicitly so that the margin below counts them
+    for name, flip in _VARIANTS[:3]:
+        r_v = flip @ best[2]
+        if all(rotation_angle_deg(r_v, q[2]) > 12.0 for q in fits):
+            s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose, iters=10, sub=400)
+            cost_v, inl_v, rms_v = _score(x, tree, s_v, r_v, t_v)
+            fits.append((cost_v, s_v, r_v, t_v, inl_v, rms_v, best[6] + f"+{name}"))
+    best, margin, prominence = _best_by_cues(fits, x, v, f, loops, c0, r0)
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
     scale = s / r0
@@ -443,9 +453,51 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     sym = planes[0][2] if planes else 1.0
     u, _, vt = np.linalg.svd(r)
     rot = u @ vt
-    return PoseFit(float(scale), rot, translation, _confidence(inl, margin), inl, rms, float(margin), float(sym),
-                   method, candidates=len(inits), seconds=time.perf_counter() - t0,
-                   details={"truncated_cost_mm": round(cost * 1000, 3)})
+    return PoseFit(float(scale), rot, translation, _confidence(inl, margin, prominence), inl, rms, float(margin), float(sym),
+                   method, candidates=len(coarse), seconds=time.perf_counter() - t0,
+                   details={"truncated_cost_mm": round(cost * 1000, 3),
+                            "nose_prominence_mm": round(prominence * 1000, 2), "alternatives": len(fits)})
+
+
+def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray | None,
+                  loops: list[np.ndarray], c0: np.ndarray, r0: float) -> tuple[tuple, float, float]:
+    """(best fit, margin m, its nose prominence m) by the truncated cost and two cues of an upright face:
+
+    * a mouth opening below the fitted nose counts as :data:`_MOUTH_BONUS_M` less cost (upside
+      down or turned round, none is there);
+    * a nose that stands out of the cheeks (:func:`~scantalk.geometry.face.features.face_likeness`
+      on the fitted sample): without one (the reference face laid on the back of a head, a dome,
+      an egg) the fit costs up to :data:`_NOSE_PENALTY_M` more.
+
+    The margin is the gap to the best fit whose rotation is more than 30 degrees away."""
+    mouth = [bool(loops) and _has_mouth_below_nose(v, f, loops, c0, r0, q) for q in fits]
+    prom = [float(face_likeness(q[1] * x @ q[2].T + q[3])["nose_prominence_m"]) for q in fits]
+    eff = [q[0] - (_MOUTH_BONUS_M if m else 0.0) + _NOSE_PENALTY_M * float(np.clip((0.02 - p) / 0.01, 0.0, 1.0))
+           for q, m, p in zip(fits, mouth, prom)]
+    order = np.argsort(eff, kind="stable")
+    bi = int(order[0])
+    best = fits[bi]
+    others = [eff[i] for i in order[1:] if rotation_angle_deg(fits[i][2], best[2]) > 30.0]
+    margin = (min(others) - eff[bi]) if others else _TRUNC_M
+    if mouth[bi]:
+        best = (*best[:6], best[6] + "+mouth")
+    return best, float(margin), prom[bi]
+
+
+def _coarse(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, method: str) -> tuple:
+    s, r, t = _icp(x, tree, s, r, t, iters=4, sub=200)
+    return (_score(x, tree, s, r, t)[0], s, r, t, method)
+
+
+def _distinct(hyps: list[tuple], count: int, min_deg: float = 30.0) -> list[tuple]:
+    """The first ``count`` of the sorted hypotheses whose rotations are ``min_deg`` apart."""
+    out: list[tuple] = []
+    for h in hyps:
+        if all(rotation_angle_deg(h[2], q[2]) > min_deg for q in out):
+            out.append(h)
+        if len(out) == count:
+            break
+    return out
 
 
 def fit_landmarks(points: np.ndarray, ibug_ids: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, float]:
