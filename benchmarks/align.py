@@ -45,6 +45,8 @@ SHARED = Path(os.environ.get("SCANTALK_SHARED", ROOT.parent / "shared"))
 MESHES = SHARED / "data" / "meshes"
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 ROT_TOL_DEG, SCALE_TOL = 10.0, 0.10
+#: the run the pose fit's confidence ramps were calibrated on (scantalk.geometry.face.pose)
+CALIBRATED_ON = "seed 1, 10 rotations per mesh"
 README_BEGIN, README_END = "<!-- pose-benchmark:begin -->", "<!-- pose-benchmark:end -->"
 
 
@@ -155,7 +157,8 @@ def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
                      "method": res.method, "seconds": sec,
                      "fit_rot_err_deg": rotation_angle_deg(np.asarray(pose["rotation"]), r_true) if pose else None,
                      "fit_scale_err": abs(pose["scale"] / s_true - 1.0) if pose else None,
-                     "inliers": pose.get("inliers"), "margin_mm": 1000 * pose["margin"] if pose else None})
+                     "inliers": pose.get("inliers"), "margin_mm": 1000 * pose["margin"] if pose else None,
+                     "nose_prominence_mm": pose.get("nose_prominence_mm")})
     return {"name": case["name"], "family": case["family"], "vertices": int(mesh.num_vertices),
             "scale_ref": "known units" if case["s0"] is not None else "self",
             "rotation_ref": "self" if case["frame"] == "fitted" else "known frame", "cases": rows,
@@ -267,6 +270,15 @@ def markdown(data: dict[str, Any]) -> str:
     if selfref:
         lines += ["", "Reference frame measured on the file itself (consistency, not absolute truth): "
                   + ", ".join(selfref) + "."]
+    weak = [(np.mean([c["ok"] for c in r["cases"]]), r["name"]) for r in data["meshes"]]
+    weak = sorted((ok, name) for ok, name in weak if ok < 0.8)
+    if weak:
+        listed = ", ".join(f"{name} ({100 * ok:.0f} %)" for ok, name in weak)
+        lines += ["", f"Meshes within the bounds on under 80 % of their poses: {listed}."]
+    cal = data["settings"].get("calibrated_on")
+    if cal:
+        lines += ["", (f"The confidence ramps were calibrated on a run with {cal} (other rotations than "
+                       f"this run's seed {data['settings']['seed']}).")]
     lines += ["", "| target | measured | |", "|---|---|---|",
               f"| rotation <= 10 deg and scale <= 10 % on >= 95 % of cases | {100 * allr['ok_rate']:.1f} % | "
               f"{met(allr['ok_rate'] >= 0.95)} |",
@@ -315,7 +327,7 @@ def main() -> int:
                 print(f"{r['name']}: {100 * ok:.0f} % ok, load {r['loadavg']:.1f}", file=sys.stderr, flush=True)
         results.sort(key=lambda r: [c["name"] for c in cases].index(r["name"]))
         data = {"settings": {"rotations": a.rotations, "full": a.full, "seed": a.seed, "rot_tol_deg": ROT_TOL_DEG,
-                             "scale_tol": SCALE_TOL},
+                             "scale_tol": SCALE_TOL, "calibrated_on": CALIBRATED_ON},
                 "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                             "loadavg_start": load0, "loadavg_end": os.getloadavg(),
                             "wall_s": time.perf_counter() - t0},

@@ -15,7 +15,8 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
    similarity to the reference face's landmarks;
 3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
    plane, profile search and ICP with scale against our procedural reference face), used when its
-   confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD`. A fitted rotation within
+   confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD` (or, reported as unsure,
+   when it reaches :data:`UNSURE_FIT_MIN` and the mesh's own axes fit clearly worse). A fitted rotation within
    15 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned, and captured faces
    differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
    templates, already in the model frame, fit 8.6-10.6 degrees off); the scale is
@@ -68,6 +69,10 @@ _AXES = {
 _SNAP_DEG = 15.0
 #: the 24 axis-aligned rotations (the cube's rotation group)
 _AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
+#: an unsure fit is still used when its confidence reaches this and the mesh's own axes fit worse
+#: by at least _UPRIGHT_GAP_MM (truncated cost): keeping the axes is then the worse bet
+UNSURE_FIT_MIN = 0.01
+_UPRIGHT_GAP_MM = 0.5
 
 
 @dataclass(frozen=True)
@@ -295,6 +300,16 @@ def estimate_alignment(
                      f"{fit.confidence:.2f}, {100 * fit.inliers:.0f} % of the reference face within 6 mm")
         if fit.confidence >= CONFIDENCE_THRESHOLD:
             return _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
+        if fit.confidence >= UNSURE_FIT_MIN and fit.details.get("upright_gap_mm", 0.0) >= _UPRIGHT_GAP_MM:
+            # unsure, but the mesh's own axes fit clearly worse than the best fit: the fit is the
+            # better bet (still reported as unsure, with the flags that fix it)
+            res = _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
+            res.warnings.append(
+                f"the pose fit is unsure (confidence {fit.confidence:.2f} < {CONFIDENCE_THRESHOLD}) but fits far "
+                "better than the axes as they are, so it was used; if the face is not upright and looking +z "
+                "after alignment, pass --up/--forward, --landmarks FILE or a 4x4 --transform")
+            return AlignmentResult(res.alignment, res.units, False, res.steps, res.warnings,
+                                   confidence=fit.confidence, method=fit.method + " (unsure)", pose=res.pose)
         warnings.append(
             f"the pose fit is unsure (confidence {fit.confidence:.2f} < {CONFIDENCE_THRESHOLD}): kept the "
             "axes as they are (y up, face looking +z); if the face is not upright and looking +z, pass "

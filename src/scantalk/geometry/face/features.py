@@ -24,6 +24,7 @@ Every finder here assumes the mesh is already in the model frame: run
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import pairwise
 
 import numpy as np
 import scipy.sparse as sp
@@ -280,7 +281,7 @@ def _midline_contact(v: np.ndarray, faces: np.ndarray, centre: np.ndarray, nose:
     peaks = np.flatnonzero((smooth[1:-1] >= smooth[:-2]) & (smooth[1:-1] > smooth[2:])) + 1
     # adjacent bulges at least 3 mm apart; of the grooves between them, the one nearest the loop's height
     best: tuple[float, int] | None = None
-    for a, b in zip(peaks[:-1], peaks[1:]):
+    for a, b in pairwise(peaks):
         if (b - a) * bin_m < 0.003:
             continue
         k = a + int(np.argmin(smooth[a:b + 1]))

@@ -47,10 +47,11 @@ _SAMPLES = 4000
 _INLIER_M = 0.006      # a reference point within 6 mm of the surface is an inlier
 _TRUNC_M = 0.015       # residuals are truncated here when scoring (m, reference frame)
 _PROFILE_TRUNC_M = 0.006
-#: confidence ramps (calibrated on the pose benchmark, seed 1; see benchmarks/align.py): the inlier
-#: share from 0 to 1 between these, the margin up to this
-_CONF_INLIERS = (0.35, 0.65)
-_CONF_MARGIN_M = 0.001
+#: confidence ramps, calibrated on the pose benchmark (seed 1, 10 rotations per mesh; the reported run
+#: uses seed 0): the lowest confident-but-wrong rate (under 1 %) with the most right fits confident.
+#: The inlier share ramps from 0 to 1 between these, the margin up to this
+_CONF_INLIERS = (0.55, 0.85)
+_CONF_MARGIN_M = 0.00125
 _MOUTH_BONUS_M = 0.001  # a mouth opening below the fitted nose counts as this much less cost
 _NOSE_PENALTY_M = 0.0015  # no nose standing out of the cheeks costs this much more
 
@@ -445,7 +446,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose, iters=10, sub=400)
             cost_v, inl_v, rms_v = _score(x, tree, s_v, r_v, t_v)
             fits.append((cost_v, s_v, r_v, t_v, inl_v, rms_v, best[6] + f"+{name}"))
-    best, margin, prominence = _best_by_cues(fits, x, v, f, loops, c0, r0)
+    best, margin, prominence, upright_gap = _best_by_cues(fits, x, v, f, loops, c0, r0)
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
     scale = s / r0
@@ -456,12 +457,13 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     return PoseFit(float(scale), rot, translation, _confidence(inl, margin, prominence), inl, rms, float(margin), float(sym),
                    method, candidates=len(coarse), seconds=time.perf_counter() - t0,
                    details={"truncated_cost_mm": round(cost * 1000, 3),
-                            "nose_prominence_mm": round(prominence * 1000, 2), "alternatives": len(fits)})
+                            "nose_prominence_mm": round(prominence * 1000, 2),
+                            "upright_gap_mm": round(upright_gap * 1000, 3), "alternatives": len(fits)})
 
 
 def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray | None,
-                  loops: list[np.ndarray], c0: np.ndarray, r0: float) -> tuple[tuple, float, float]:
-    """(best fit, margin m, its nose prominence m) by the truncated cost and two cues of an upright face:
+                  loops: list[np.ndarray], c0: np.ndarray, r0: float) -> tuple[tuple, float, float, float]:
+    """(best fit, margin m, its nose prominence m, upright gap m) by the truncated cost and two cues of an upright face:
 
     * a mouth opening below the fitted nose counts as :data:`_MOUTH_BONUS_M` less cost (upside
       down or turned round, none is there);
@@ -469,7 +471,8 @@ def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray
       on the fitted sample): without one (the reference face laid on the back of a head, a dome,
       an egg) the fit costs up to :data:`_NOSE_PENALTY_M` more.
 
-    The margin is the gap to the best fit whose rotation is more than 30 degrees away."""
+    The margin is the gap to the best fit whose rotation is more than 30 degrees away; the upright
+    gap the one to the best fit within 20 degrees of the mesh's own axes (0 when that is the best)."""
     mouth = [bool(loops) and _has_mouth_below_nose(v, f, loops, c0, r0, q) for q in fits]
     prom = [float(face_likeness(q[1] * x @ q[2].T + q[3])["nose_prominence_m"]) for q in fits]
     eff = [q[0] - (_MOUTH_BONUS_M if m else 0.0) + _NOSE_PENALTY_M * float(np.clip((0.02 - p) / 0.01, 0.0, 1.0))
@@ -481,7 +484,10 @@ def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray
     margin = (min(others) - eff[bi]) if others else _TRUNC_M
     if mouth[bi]:
         best = (*best[:6], best[6] + "+mouth")
-    return best, float(margin), prom[bi]
+    # how much worse the mesh's own axes fit (the best fit within 20 degrees of no rotation)
+    upright = [eff[i] for i in range(len(fits)) if rotation_angle_deg(fits[i][2], np.eye(3)) < 20.0]
+    gap = (min(upright) - eff[bi]) if upright else _TRUNC_M
+    return best, float(margin), prom[bi], float(gap)
 
 
 def _coarse(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, method: str) -> tuple:
