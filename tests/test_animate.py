@@ -231,7 +231,10 @@ def test_a_mesh_in_any_pose_animates_like_the_upright_one(tiny_model_dir):
     k, t = 250.0, np.array([12.0, -40.0, 7.0])  # quarter-millimetre units, moved
     user = Mesh(k * head.vertices @ r.T + t, head.faces)
     turned = animate(user, wave, model=tiny_model_dir)
-    assert turned.report["alignment"]["confident"]
+    # the pose fit was used; the size is the reference face's (quarter-millimetres are no unit), so
+    # the result is reported as unsure about the scale
+    assert not turned.report["alignment"]["method"].startswith("axes")
+    assert any("--units" in w for w in turned.report["alignment"]["warnings"])
     motion = upright.vertices - head.vertices[None].astype(np.float32)
     back = ((turned.vertices - user.vertices[None].astype(np.float32)) @ r.astype(np.float32)) / k
     scale = float(np.abs(motion).max())
