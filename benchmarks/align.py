@@ -1,6 +1,7 @@
 """Pose benchmark: rotation, scale, failure and confident-but-wrong rates of the alignment.
 
-    python benchmarks/align.py [--json align.json] [--rotations 50] [--full] [--jobs 2] [--update-readme]
+    python benchmarks/align.py [--json align.json] [--rotations 50] [--seed 0] [--full] [--jobs 2] [--update-readme]
+    python benchmarks/align.py --seed 1 --cases-only --json cal.json   # the calibration run (no mouth/timing)
 
 Every mesh in ``../shared/data/meshes`` (registered faces, other topologies, the raw scan, the
 statue, the bust; ``--full`` every VOCAset / BIWI_6 / Multiface subject, else 3 of each), crops
