@@ -9,8 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
-from scantalk.errors import CheckpointError
+from scantalk.errors import CheckpointError, ConfigError
 from scantalk.nn.audio import whisper_ct2
 from scantalk.nn.audio import AudioEncoderConfig, build_audio_encoder, extract_features, log_mel_spectrogram
 from scantalk.nn.audio.whisper_ct2 import (
@@ -198,6 +199,36 @@ def test_whisper_windows_any_length(tmp_path):
     torch.testing.assert_close(frames[..., :50], first)
     torch.testing.assert_close(frames[..., 100:], last)
     assert enc(x, 63).shape == (2, 63, 32)
+
+
+def test_whisper_shorter_inference_window_is_opt_in_and_eval_only():
+    """inference_positions: one shorter window (first positional embeddings) for clips that fit, in eval
+    mode only; unset (the default) the full window is used, as in training."""
+    cfg = AudioEncoderConfig(kind="whisper", hf_config={"d_model": 32, "encoder_layers": 1,
+                                                        "encoder_attention_heads": 2, "encoder_ffn_dim": 64,
+                                                        "max_source_positions": 50})
+    torch.manual_seed(0)
+    enc = build_audio_encoder(cfg).eval()
+    assert enc.inference_positions is None and enc.window_positions(8000) == 50
+    x = torch.randn(1, 6000) * 0.1  # 0.375 s: fits a 20-position (0.4 s) window
+    with torch.no_grad():
+        full = enc.frame_features(enc.prepare_waveform(x))
+        mel = log_mel_spectrogram(F.pad(x, (0, 6400 - 6000)), n_mels=80)
+        want = enc.encode_mel(mel, 20)[:, :19].transpose(1, 2)  # ceil(6000 / 320) = 19 valid frames
+        enc.inference_positions = 20
+        assert enc.window_positions(6000) == 20 and enc.window_positions(6401) == 50  # too long: full window
+        short = enc.frame_features(enc.prepare_waveform(x))
+    assert short.shape == full.shape == (1, 32, 19)
+    torch.testing.assert_close(short, want)
+    assert float((short - full).abs().max()) > 1e-4  # the padding is seen by attention: a different function
+    enc.train()  # training always uses the full window (the features the model was trained on)
+    assert enc.window_positions(6000) == 50
+    enc.eval()
+    enc.inference_positions = 51
+    with pytest.raises(ConfigError, match="inference_positions"):
+        enc.window_positions(100)
+    with pytest.raises(ConfigError, match="expects log-mel"):
+        enc.encode_mel(mel, 30)
 
 
 # ---------------------------------------------------------------------------------------------

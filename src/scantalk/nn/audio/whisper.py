@@ -145,6 +145,12 @@ class WhisperScanTalkEncoder(AudioEncoder):
     _cnn_prefixes: ClassVar[tuple[str, ...]] = ("conv1.", "conv2.")
     #: windows encoded per batch (bounds the attention memory for long audio)
     window_batch: int = 4
+    #: Inference only (eval mode): encoder positions (50 per second) of ONE shorter padded window for
+    #: audio that fits in it, e.g. 500 = 10 s, using the first positional embeddings; None (the
+    #: default) = always the full window (1500 = 30 s), which is what training features use.
+    #: Shorter windows change the output (attention sees less padding): see
+    #: ``benchmarks/whisper_window.py`` for the measured difference before enabling it.
+    inference_positions: int | None = None
 
     def __init__(self, dims: WhisperDims | None = None, audio_config: AudioEncoderConfig | None = None,
                  device: torch.device | str | None = None) -> None:
@@ -169,9 +175,31 @@ class WhisperScanTalkEncoder(AudioEncoder):
         """Samples per Whisper window (480,000 = 30 s for 1500 positions)."""
         return _MEL_PER_POSITION * int(self.config.max_source_positions) * 160
 
-    def encode_mel(self, mel: torch.Tensor) -> torch.Tensor:
-        """(B, n_mels, 2 * positions) log-mel -> (B, positions, d_model) hidden states (Whisper's encoder)."""
-        expected = _MEL_PER_POSITION * self.config.max_source_positions
+    def window_positions(self, num_samples: int) -> int:
+        """Encoder positions per window for a clip of ``num_samples`` samples (16 kHz).
+
+        The full window, except in eval mode with :attr:`inference_positions` set and a clip that fits
+        in that shorter window.
+        """
+        full = int(self.config.max_source_positions)
+        short = self.inference_positions
+        if short is None or self.training:
+            return full
+        short = int(short)
+        if not 1 <= short <= full:
+            raise ConfigError(f"whisper inference_positions must be in [1, {full}], got {short}")
+        return short if num_samples <= _MEL_PER_POSITION * short * 160 else full
+
+    def encode_mel(self, mel: torch.Tensor, positions: int | None = None) -> torch.Tensor:
+        """(B, n_mels, 2 * positions) log-mel -> (B, positions, d_model) hidden states (Whisper's encoder).
+
+        ``positions`` (default: ``max_source_positions``, Whisper's full 30 s window) may be smaller:
+        the first ``positions`` positional embeddings are used (a shorter window, inference only).
+        """
+        p = self.config.max_source_positions if positions is None else int(positions)
+        if not 1 <= p <= self.config.max_source_positions:
+            raise ConfigError(f"whisper window positions must be in [1, {self.config.max_source_positions}], got {p}")
+        expected = _MEL_PER_POSITION * p
         if mel.dim() != 3 or mel.shape[1] != self.config.num_mel_bins or mel.shape[2] != expected:
             raise ConfigError(
                 f"the Whisper encoder expects log-mel of shape (B, {self.config.num_mel_bins}, {expected}), "
@@ -179,7 +207,7 @@ class WhisperScanTalkEncoder(AudioEncoder):
             )
         x = F.gelu(self.conv1(mel))
         x = F.gelu(self.conv2(x)).transpose(1, 2)
-        x = F.dropout(x + self.embed_positions.weight, self.config.dropout, self.training)
+        x = F.dropout(x + self.embed_positions.weight[:p], self.config.dropout, self.training)
         drop = self.config.encoder_layerdrop if self.training else 0.0
         for layer in self.layers:
             if drop > 0.0 and float(torch.rand(())) < drop:
@@ -190,13 +218,14 @@ class WhisperScanTalkEncoder(AudioEncoder):
     def frame_features(self, waveform: torch.Tensor) -> torch.Tensor:
         """Whisper encoder output at 50 Hz, (B, D, ceil(N / 320))."""
         b, n = waveform.shape
-        win = self.window_samples
+        positions = self.window_positions(n)
+        win = _MEL_PER_POSITION * positions * 160
         n_win = -(-n // win)
         padded = F.pad(waveform, (0, n_win * win - n)).reshape(b * n_win, win)
         outs = []
         for start in range(0, b * n_win, self.window_batch):
             mel = log_mel_spectrogram(padded[start : start + self.window_batch], n_mels=int(self.config.num_mel_bins))
-            outs.append(self.encode_mel(mel))
+            outs.append(self.encode_mel(mel, positions))
         hidden = torch.cat(outs, dim=0)  # (B * n_win, P, D)
         hidden = hidden.reshape(b, n_win * hidden.shape[1], hidden.shape[2])
         return hidden[:, : whisper_output_length(n)].transpose(1, 2)

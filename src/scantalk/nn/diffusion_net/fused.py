@@ -70,6 +70,12 @@ def _gradient_features(gx: torch.Tensor, gy: torch.Tensor, weights: tuple[torch.
     return s.tanh_()
 
 
+def _tanh_of_half_(s: torch.Tensor) -> torch.Tensor:
+    """tanh(s / 2) in place, as 2 sigmoid(s) - 1: the same function (absolute error ~1e-7), but
+    torch's CPU sigmoid is about 3x faster than its tanh (measured: 137 vs 472 us per 131k floats)."""
+    return s.sigmoid_().mul_(2.0).sub_(1.0)
+
+
 class DiffusionNetBlock(reference.DiffusionNetBlock):
     """The reference block (same parameters) on (V, b, C) activations: b frames folded into the columns.
 
@@ -119,8 +125,10 @@ class DiffusionNetBlock(reference.DiffusionNetBlock):
         lins = [m for m in self.mlp.children() if isinstance(m, nn.Linear)]
         c = self.width
         w1 = lins[0].weight
+        wx, wy = _complex_weights(self.gradient_features)
         return {
-            "are_t": self.gradient_features.A_re.weight.t(), "aim_t": self.gradient_features.A_im.weight.t(),
+            # doubled (exact in floating point): tanh(s) = 2 sigmoid(2 s) - 1, see _tanh_into
+            "wx2": wx * 2.0, "wy2": wy * 2.0,
             "w1": (w1[:, :c].t(), w1[:, c:2 * c].t(), w1[:, 2 * c:].t(), lins[0].bias),
             "rest": [(m.weight.t(), m.bias) for m in lins[1:]],
         }
@@ -130,12 +138,12 @@ class DiffusionNetBlock(reference.DiffusionNetBlock):
                          h_init: tuple[torch.Tensor, torch.Tensor] | None = None) -> torch.Tensor:
         """out (N, C) = x + MLP(concat[x, x_dif, gf]) for (N, C) tiles, with no allocation."""
         n, c = x.shape
-        bre, bim = ws.get("bre", (n, c)), ws.get("bim", (n, c))
-        torch.mm(gx, wts["are_t"], out=bre)
-        bre.addmm_(gy, wts["aim_t"], alpha=-1.0)
-        torch.mm(gy, wts["are_t"], out=bim)
-        bim.addmm_(gx, wts["aim_t"])
-        gf = bre.mul_(gx).addcmul_(gy, bim).tanh_()
+        both = ws.get("bre_bim", (n, 2 * c))  # 2 [Re | Im] of the rotated gradients, two GEMMs
+        torch.mm(gx, wts["wx2"], out=both)
+        both.addmm_(gy, wts["wy2"])
+        gf = ws.get("gf", (n, c))
+        torch.mul(gx, both[:, :c], out=gf)
+        gf = _tanh_of_half_(gf.addcmul_(gy, both[:, c:]))
         w1a_t, w1b_t, w1c_t, b1 = wts["w1"]
         h = ws.get("h0", (n, w1a_t.shape[1]))
         if h_init is None:
