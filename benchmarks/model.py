@@ -179,12 +179,19 @@ def _dense_reference_decode(decoder, geometry, latent, surf):
     return decoder.last_lin(x)
 
 
+_LAST_CPU = [0.0]  # best CPU time (this process) of the last _best call
+
+
 def _best(fn, repeats: int) -> tuple[float, Any]:
-    best, out = float("inf"), None
+    """(best wall time, last output); the best CPU time goes to ``_LAST_CPU`` (robust to a loaded machine:
+    a descheduled process loses wall time, not CPU time)."""
+    best, best_cpu, out = float("inf"), float("inf"), None
     for _ in range(repeats):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         out = fn()
         best = min(best, time.perf_counter() - t)
+        best_cpu = min(best_cpu, time.process_time() - c)
+    _LAST_CPU[0] = best_cpu
     return best, out
 
 
@@ -212,10 +219,12 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         model = _model().eval()
         model.predict(tmpl, wav[:8000], ops, fps=FPS)  # warm-up (library init, allocator)
         res["ours_s"], out = _best(lambda: model.predict(tmpl, wav, ops, fps=FPS), repeats)
+        res["ours_cpu_s"] = _LAST_CPU[0]
         with torch.no_grad():
             res["audio_s"], lat = _best(lambda: model.encode_audio(wav[None], frames)[0], 1)
             res["encoder_s"], geom = _best(lambda: model.encode_mesh(tmpl, ops), 1)
             res["decoder_s"], _ = _best(lambda: model.decode(geom, lat, ops), repeats)
+            res["decoder_cpu_s"] = _LAST_CPU[0]
         res["decoder_ms_per_frame"] = 1e3 * res["decoder_s"] / frames
         res["output_finite"] = bool(torch.isfinite(out).all())
         res["ours_peak_rss_mb"] = _peak_rss_mb()
@@ -232,6 +241,7 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
             _dense_reference_decode(model.decoder, model.encode_mesh(tmpl, ops),
                                     model.encode_audio(wav[None, :8000], 8)[0], surf)
             res["baseline_s"], (out, (geom, lat, d_ref)) = _best(baseline, repeats)
+            res["baseline_cpu_s"] = _LAST_CPU[0]
             d_ours = model.decode(geom, lat, ops)  # displacements compared before adding the template
             res["baseline_vs_ours_max_rel_diff"] = float((d_ref - d_ours).abs().max() / d_ref.abs().max())
         res["baseline_peak_rss_mb"] = _peak_rss_mb()
@@ -242,6 +252,11 @@ def run_case(spec: dict[str, Any]) -> dict[str, Any]:
         model = load_model(default_model_path())  # Whisper tiny.en (our encoder) + the shipped weights
         model.predict(tmpl, wav[:8000], ops, fps=FPS)  # warm-up
         res["default_s"], out = _best(lambda: model.predict(tmpl, wav, ops, fps=FPS), repeats)
+        res["default_cpu_s"] = _LAST_CPU[0]
+        with torch.no_grad():  # where the default model's time goes (Whisper: a padded 30 s window)
+            res["default_audio_s"], lat = _best(lambda: model.encode_audio(wav[None], frames)[0], repeats)
+            geom = model.encode_mesh(tmpl, ops)
+            res["default_decoder_s"], _ = _best(lambda: model.decode(geom, lat, ops), repeats)
         res["default_peak_rss_mb"] = _peak_rss_mb()
         res["default_output_finite"] = bool(torch.isfinite(out).all())
     elif kind == "train":
@@ -383,16 +398,24 @@ def _fmt(x: Any, spec: str = ".2f") -> str:
 
 def render(r: dict[str, Any]) -> str:
     """The README section (markdown table, floor, targets) of one saved run."""
-    lines = ["| mesh | V | T | threads | ours s | RSS MB | dense baseline s | RSS MB | speed-up | decoder ms/frame "
-             "| audio s | default model s | train step s | train RSS MB | load |",
-             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| mesh | V | T | threads | ours s (CPU s) | RSS MB | dense baseline s (CPU s) | RSS MB | speed-up "
+             "| decoder ms/frame | audio s | default model s (CPU s) | of it: Whisper s + decoder s | train step s "
+             "| train RSS MB | load |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+
+    def with_cpu(c: dict[str, Any], key: str) -> str:
+        cpu = c.get(key.replace("_s", "_cpu_s"))
+        return _fmt(c.get(key)) + ("" if cpu is None else f" ({cpu:.2f})")
+
     for c in r["cases"]:
+        split = ("-" if c.get("default_audio_s") is None
+                 else f"{c['default_audio_s']:.2f} + {c['default_decoder_s']:.2f}")
         lines.append(
-            f"| {c['mesh']} | {c['vertices']} | {c['frames']} | {c['threads']} | {_fmt(c['ours_s'])} | "
-            f"{_fmt(c['ours_peak_rss_mb'], '.0f')} | {_fmt(c.get('baseline_s'))} | "
+            f"| {c['mesh']} | {c['vertices']} | {c['frames']} | {c['threads']} | {with_cpu(c, 'ours_s')} | "
+            f"{_fmt(c['ours_peak_rss_mb'], '.0f')} | {with_cpu(c, 'baseline_s')} | "
             f"{_fmt(c.get('baseline_peak_rss_mb'), '.0f')} | {_fmt(c.get('speedup'), '.1f')} | "
-            f"{_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | {_fmt(c.get('default_s'))} | "
-            f"{_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
+            f"{_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | {with_cpu(c, 'default_s')} | "
+            f"{split} | {_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
             f"{_fmt(c.get('load_average'), '.1f')} |")
     floor_ms = {k: round(v, 1) for k, v in r["floor_ms_per_frame"].items()}
     lines.append("")
@@ -411,9 +434,12 @@ def render(r: dict[str, Any]) -> str:
         for label, value, limit in (("HuBERT-base-sized model <= 1.5 s", c["ours_s"], 1.5),
                                     ("default (Whisper tiny.en) model <= 0.6 s", c.get("default_s"), 0.6)):
             if value is not None:
-                verdicts.append(f"{label}: {'met' if value <= limit else 'missed'} ({value:.2f} s)")
+                cpu = c.get("ours_cpu_s" if label.startswith("HuBERT") else "default_cpu_s")
+                verdicts.append(f"{label}: {'met' if value <= limit else 'missed'} ({value:.2f} s wall"
+                                + ("" if cpu is None else f", {cpu:.2f} s CPU") + ")")
         lines.append("")
-        lines.append(f"Targets (5,023 vertices, {c['frames']} frames, 1 thread): " + "; ".join(verdicts) + ".")
+        lines.append(f"Targets (5,023 vertices, {c['frames']} frames, 1 thread; wall time decides, CPU time shows "
+                     "what a loaded machine took away): " + "; ".join(verdicts) + ".")
     end = r.get("load_average_end")
     lines.append(f"Load average {r['cases'][0].get('load_average', 0):.1f} at the start"
                  + (f", {end[0]:.1f} at the end" if end else "") + " (1 min; 2 cores).")

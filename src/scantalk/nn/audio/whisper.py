@@ -160,7 +160,12 @@ class WhisperScanTalkEncoder(AudioEncoder):
         c = self.config
         self.conv1 = nn.Conv1d(c.num_mel_bins, c.d_model, kernel_size=3, padding=1, device=device)
         self.conv2 = nn.Conv1d(c.d_model, c.d_model, kernel_size=3, stride=2, padding=1, device=device)
-        self.embed_positions = nn.Embedding(c.max_source_positions, c.d_model, device=device)
+        # Built from a given weight: nn.Embedding's own init (normal_) on the meta device goes through
+        # torch._refs, which imports torch._dynamo (seconds of start-up) for a tensor that is replaced anyway.
+        pos = torch.empty(c.max_source_positions, c.d_model, device=device)
+        if pos.device.type != "meta":
+            nn.init.normal_(pos)
+        self.embed_positions = nn.Embedding(c.max_source_positions, c.d_model, _weight=pos)
         self.embed_positions.requires_grad_(False)
         self.layers = nn.ModuleList([WhisperEncoderLayer(c, device) for _ in range(c.encoder_layers)])
         self.layer_norm = nn.LayerNorm(c.d_model, device=device)

@@ -17,10 +17,10 @@ runs the decoder on concat(geometry[v], audio[t]) without building that input.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -44,14 +44,23 @@ class Workspace:
     def __init__(self, device: torch.device, dtype: torch.dtype) -> None:
         self.device, self.dtype = device, dtype
         self._bufs: dict[str, torch.Tensor] = {}
+        self._views: dict[str, dict[tuple[int, ...], torch.Tensor]] = {}  # per buffer: shape -> view
 
     def get(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
-        n = int(np.prod(shape))
+        views = self._views.get(name)
+        if views is not None:
+            view = views.get(shape)
+            if view is not None:  # the hot path: called ~20 times per vertex tile
+                return view
+        n = math.prod(shape)
         buf = self._bufs.get(name)
         if buf is None or buf.numel() < n:
             buf = torch.empty(n, device=self.device, dtype=self.dtype)
             self._bufs[name] = buf
-        return buf[:n].view(shape)
+            self._views[name] = {}  # views of the old buffer are no longer handed out
+        view = buf[:n].view(shape)
+        self._views.setdefault(name, {})[shape] = view
+        return view
 
 
 def _complex_weights(gf: reference.SpatialGradientFeatures) -> tuple[torch.Tensor, torch.Tensor]:
