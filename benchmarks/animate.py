@@ -281,8 +281,9 @@ def markdown(doc: dict[str, Any]) -> str:
         target = "" if "target" not in r else f"{r['target']}: {'met' if r['met'] else 'missed'}"
         rtf = f"{r['rtf']:.2f}" if "rtf" in r else "-"
         each = ", ".join(f"{w:.2f}" for w in r["wall_all_s"])
+        again = f" (re-run {r['measured']})" if r.get("measured", doc["date"]) != doc["date"] else ""
         out.append(
-            f"| {LABELS.get(r['case'], r['case'])} | {r['runs']} | {r['wall_s']:.2f} ({each}) | {rtf} | "
+            f"| {LABELS.get(r['case'], r['case'])}{again} | {r['runs']} | {r['wall_s']:.2f} ({each}) | {rtf} | "
             f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {r.get('threads') or r.get('report', {}).get('threads') or '-'} | "
             f"{r['load_before']:.1f} -> {r['load_after']:.1f} | {target} |"
         )
@@ -323,6 +324,14 @@ def markdown(doc: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def merge_rows(saved: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
+    """``saved`` with the rows of ``new`` in place of (or after) the rows of the same case; the replaced
+    rows carry their own ``measured`` date, shown in the table."""
+    fresh = {r["case"]: {**r, "measured": new["date"]} for r in new["rows"]}
+    rows = [fresh.pop(r["case"], r) for r in saved["rows"]]
+    return {**saved, "rows": rows + list(fresh.values())}
+
+
 def update_readme(table: str, readme: Path = ROOT / "README.md") -> None:
     text = readme.read_text()
     if MARK_START not in text or MARK_END not in text:
@@ -340,6 +349,8 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=3, help="runs per case (median; default 3)")
     ap.add_argument("--repeats-long", type=int, default=1, help="runs of the batch and stream cases (default 1)")
     ap.add_argument("--repeats-threads", type=int, default=2, help="runs of each thread case (default 2)")
+    ap.add_argument("--merge", type=Path, default=None,
+                    help="with --only: replace those cases' rows in this saved JSON (each keeps its own date)")
     ap.add_argument("--only", default=None, help=f"comma-separated cases ({', '.join(LABELS)}; threads = all thread cases)")
     ap.add_argument("--stream-window", type=float, default=1.5, help="stream window in seconds (default 1.5)")
     ap.add_argument("--lookahead", type=float, default=0.5, help="stream look-ahead in seconds (default 0.5)")
@@ -356,6 +367,8 @@ def main() -> int:
     doc = run_all(args)
     for r in doc["rows"]:
         r.pop("stdout", None)
+    if args.merge:
+        doc = merge_rows(json.loads(args.merge.read_text()), doc)
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(doc, indent=2))

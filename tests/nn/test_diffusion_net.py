@@ -333,3 +333,24 @@ def test_diffusionnet_decoder_parity(shared_file):
     for y in outs:
         assert y.shape == (5, v, 3)
         assert _rel(y, g["y_out"]) < 1e-5
+
+
+def test_workspace_reuses_one_buffer_per_name_and_grows():
+    """Views of one buffer per name (same memory for every shape); a larger request replaces the buffer."""
+    ws = fused.Workspace(torch.device("cpu"), torch.float32)
+    a = ws.get("h", (4, 3))
+    assert ws.get("h", (4, 3)) is a and a.is_contiguous()
+    b = ws.get("h", (2, 5))
+    assert b.data_ptr() == a.data_ptr() and b.shape == (2, 5)
+    big = ws.get("h", (10, 10))  # grows: a new buffer, and the small shapes now view it
+    assert big.shape == (10, 10)
+    assert ws.get("h", (4, 3)).data_ptr() == big.data_ptr() != a.data_ptr()
+    assert ws.get("other", (4, 3)).data_ptr() != big.data_ptr()
+
+
+def test_fast_gradient_features_equal_tanh():
+    """The inference path's tanh(s / 2) = 2 sigmoid(s) - 1 (a faster kernel) is tanh to float32 rounding."""
+    s = torch.linspace(-40.0, 40.0, 20001)
+    got = fused._tanh_of_half_(s.clone())
+    assert float((got.double() - torch.tanh(s.double() / 2)).abs().max()) < 3e-7
+    assert bool(torch.isfinite(got).all())
