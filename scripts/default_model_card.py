@@ -168,13 +168,15 @@ def _reading(q: dict) -> str:
     parts = [f"{len(met)} of the {len(ts)} targets are met."]
     if missed:
         parts.append("Missed: " + "; ".join(f"{t['name']} ({t['value']}, needs {t['need']}: {t['gap']})" for t in missed) + ".")
+        vl = [v for _, v in tr.get("val_loss_curve", [])]
+        trend = ("the validation loss was lowest at the last validation (still falling)" if vl and vl[-1] <= min(vl)
+                 else f"the validation loss was lowest at step {tr['best_step']} of {tr['steps']}" if vl else "")
         parts.append(
             f"Why: the model had {tr['steps']} optimiser steps ({_f(tr['epochs'], 1)} epochs of {tr['train_sequences']} "
-            f"sequences, {_f(tr['wall_hours'])} h on a shared {q['machine']['cpu_count']}-core CPU at low priority, far "
-            "fewer than the paper's) on top of the previous default model. Each new training sentence costs a full "
-            "Whisper window before its features are cached, which bounded the number of sentences; the validation LVE "
-            f"was still falling at the last validation ({_f(tr['val_lve_first_mm2'])} -> {_f(tr['val_lve_best_mm2'])} "
-            "mm^2, see the curve), so more steps are the first lever.")
+            f"sequences, {_f(tr['wall_hours'])} h on {q['machine']['cpu_count']} CPU cores shared with other work), far "
+            "fewer than the paper's 200 epochs, on top of the previous default model; " + (trend + "; " if trend else "")
+            + "and it learns from synthetic speech (espeak-ng voices) and procedural motion only, while the real-speech "
+            "scores use recorded voices.")
     return " ".join(parts)
 
 
@@ -198,11 +200,14 @@ def card_markdown(q: dict, config: dict) -> str:
         f"to {tr['train_vertices_min']}-{tr['train_vertices_max']} vertices (ground truth transferred exactly), "
         f"{_pct(tr['augmented_share'])} of them with degraded audio (noise, gain, 8 kHz band-limit, reverberation); "
         f"validation: {tr['val_sequences']} full-resolution sequences of the validation split, which selected the "
-        "checkpoint (`best` by validation LVE); the test split below was never used for selection.",
-        f"- **Training**: warm start from {tr['warm_start']}; Adam lr {tr['lr']:g}, one sequence per step, a random {tr['decode_frames']}-frame decoder window "
+        f"checkpoint (`best` by the validation {tr.get('best_metric', 'lve')}); the test split below was never used for selection.",
+        f"- **Training**: warm start from {tr['warm_start']}; Adam lr {tr['lr']:g}"
+        + "".join(f", {lr:g} from step {st}" for st, lr in tr.get("lr_steps", [])) + f", one sequence per step, a random {tr['decode_frames']}-frame decoder window "
         f"(the BiLSTM sees the whole sequence); loss = MSE + {lw['lip']:g} x lip MSE + {lw['velocity']:g} x velocity + "
         f"{lw['lip_gap']:g} x lip gap (gap MSE and its spread over time, against regression to the mean) + "
-        f"{lw['still']:g} x stillness (displacement where the truth is still). {tr['steps']} steps "
+        f"{lw['still']:g} x stillness (displacement where the truth is still"
+        + (f", plus the peak of the worst {_pct(lw['still_peak'])} of those vertices" if lw.get("still_peak") else "")
+        + f"). {tr['steps']} steps "
         f"({_f(tr['epochs'], 1)} epochs), {_f(tr['wall_hours'])} h on a shared {q['machine']['cpu_count']}-core CPU; selected step "
         f"{tr['best_step']} (validation LVE {_f(tr['val_lve_best_mm2'])} mm^2).",
         "", "![training curve: top, training loss per step (log scale, mean of 20); bottom, validation LVE per epoch]"

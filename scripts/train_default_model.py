@@ -170,6 +170,9 @@ def training_summary(run: Path) -> dict:
     best_meta = json.loads((run / "train" / "checkpoints" / "best" / "trainer_state.json").read_text())
     t = [float(r["time"]) for r in train]
     val_lve = [(int(r["step"]), float(r["value"]) * 1e6) for r in val]
+    val_loss = [(int(r["step"]), float(r["value"])) for r in rows if r["split"] == "val" and r["key"] == "val_loss"]
+    best_step = int(best_meta.get("step", 0))
+    at_best = [v for st, v in val_lve if st == best_step]
     return {
         "steps": int(train[-1]["step"]) if train else 0,
         "epochs": (int(train[-1]["step"]) / max(len(lowres["splits"]["train"]), 1)) if train else 0.0,
@@ -178,11 +181,14 @@ def training_summary(run: Path) -> dict:
         "val_sequences": len(lowres["splits"]["val"]),
         "augmented_share": aug / max(len(lowres["splits"]["train"]), 1),
         "train_vertices_min": int(min(verts)), "train_vertices_max": int(max(verts)),
-        "lr": cfg.optim.lr, "decode_frames": cfg.train.decode_frames,
+        "lr": cfg.optim.lr, "lr_steps": [list(x) for x in cfg.optim.lr_steps], "decode_frames": cfg.train.decode_frames,
         "warm_start": f"the previous default model (git {PREVIOUS_COMMIT}), same architecture",
-        "loss": {k: getattr(cfg.loss, k) for k in ("mse", "lip", "velocity", "lip_gap", "still")},
-        "best_step": int(best_meta.get("step", 0)),
-        "val_lve_best_mm2": float(best_meta.get("best_metric") or float("nan")) * 1e6,
+        "loss": {k: getattr(cfg.loss, k) for k in ("mse", "lip", "velocity", "lip_gap", "still", "still_peak")},
+        "best_step": best_step,
+        "best_metric": str(best_meta.get("best_metric_name", cfg.train.best_metric)),
+        "best_metric_value": float(best_meta.get("best_metric") or float("nan")),
+        "val_lve_best_mm2": at_best[-1] if at_best else float("nan"),
+        "val_loss_curve": val_loss,
         "val_lve_first_mm2": val_lve[0][1] if val_lve else float("nan"),
         "val_lve_curve_mm2": val_lve,
         "loss_curve": [(int(r["step"]), float(r["value"])) for r in train[:: max(1, len(train) // 400)]],

@@ -7,9 +7,8 @@ What one run does (``scantalk train CONFIG``, or :func:`train` from Python):
    (``collate = identity``). Each DDP rank gets a disjoint shard of every epoch.
 2. Computes the surface operators ONCE per neutral mesh through the on-disk operator cache
    (key: the neutral's vertices and faces) and keeps them in memory for the whole run.
-3. Trains with Adam (lr 1e-4 by default), the losses of :mod:`scantalk.train.losses`,
-   gradient clipping AFTER ``backward`` (``clip_grad_norm_``), optional gradient
-   accumulation and frame chunking (activation checkpointing of the decoder).
+3. Trains with Adam (lr 1e-4 by default, ``optim.lr_steps``), the losses of :mod:`scantalk.train.losses`, clipping
+   AFTER ``backward``, optional gradient accumulation and frame chunking (activation checkpointing).
 4. Validates every ``train.val_every`` epochs: loss, and LVE / MVE / FDD through
    ``scantalk.evaluate.metrics.compute_metrics`` when the lip / upper-face masks are known.
 5. Writes, on rank 0 only, atomically (temp folder + rename):
@@ -368,9 +367,8 @@ class Trainer:
         """
         clip = self.cfg.optim.grad_clip
         gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip if clip > 0 else float("inf")))
-        lr = self.cfg.optim.lr_at(self.step)
         for group in self.optimizer.param_groups:  # the config's schedule, also after a resume
-            group["lr"] = lr
+            group["lr"] = self.cfg.optim.lr_at(self.step)
         if math.isfinite(gnorm):
             self.optimizer.step()
         else:
