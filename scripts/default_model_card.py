@@ -59,7 +59,8 @@ def targets(q: dict) -> list[dict]:
         add(f"{mesh}: p/b/m closure", f"{_pct(p['closure'])} (chance {_pct(p['closure_chance'])})",
             f">= {_pct(th['closure'])} and >= chance + {_pct(th['closure_above_chance'])}",
             p["closure"] >= th["closure"] and p["closure"] - p["closure_chance"] >= th["closure_above_chance"],
-            f"{_pct(max(th['closure'] - p['closure'], th['closure_above_chance'] - (p['closure'] - p['closure_chance'])))} short")
+            f"{100 * max(th['closure'] - p['closure'], th['closure_above_chance'] - (p['closure'] - p['closure_chance'])):.0f} "
+            "percentage points short")
         add(f"{mesh}: r_speech", f"{_f(p['r_speech'])} (chance {_f(p['r_speech_chance'])})",
             f">= {_f(th['r_speech'])} and >= chance + {_f(th['r_speech_above_chance'])}",
             p["r_speech"] >= th["r_speech"] and p["r_speech"] - p["r_speech_chance"] >= th["r_speech_above_chance"],
