@@ -253,13 +253,15 @@ def speed(models: dict[str, object], shared: Path, repeats: int = 1) -> dict:
     wav = load_audio(shared / "data" / "audio" / "voca_test_sentence.wav", SAMPLE_RATE)
     seconds = wav.shape[0] / SAMPLE_RATE
     out: dict = {"audio_s": seconds, "load_average": list(os.getloadavg())}
-    for name, model in models.items():
+    for model in models.values():
         predict(model, mesh.vertices, mesh.faces, wav)  # warm-up (operators cached)
-        ts = []
-        for _ in range(repeats):
+    ts: dict[str, list[float]] = {name: [] for name in models}
+    for _ in range(repeats):  # interleaved: the model timed first in a row was measured slower
+        for name, model in models.items():
             t0 = time.perf_counter()
             predict(model, mesh.vertices, mesh.faces, wav)
-            ts.append(time.perf_counter() - t0)
-        out[name] = {"seconds": min(ts), "realtime_factor": min(ts) / seconds}
+            ts[name].append(time.perf_counter() - t0)
+    for name in models:
+        out[name] = {"seconds": min(ts[name]), "realtime_factor": min(ts[name]) / seconds}
     out["load_average_after"] = list(os.getloadavg())
     return out

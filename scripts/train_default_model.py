@@ -256,7 +256,7 @@ def stage_evaluate(run: Path, per_family: int) -> None:
             f.write_text(json.dumps(fn(), default=float))
         quality[key] = json.loads(f.read_text())
     models = {"new": model, "previous": load_model(previous_model(run)).eval()}
-    quality["speed"] = ev.speed(models, SHARED)
+    quality["speed"] = ev.speed(models, SHARED, repeats=3)  # best of 3 each: one run swings with the load
     size = sum(p.stat().st_size for p in ASSET.iterdir() if p.name in ("model.safetensors", "config.json"))
     cfg = json.loads((ASSET / "config.json").read_text())
     trainable = sum(int(np.prod(p.shape)) for n, p in model.named_parameters() if not n.startswith("audio_encoder."))

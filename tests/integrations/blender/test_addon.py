@@ -188,6 +188,8 @@ def test_ngons_and_existing_shape_keys_are_kept(addon, files):
                                   before)
     assert len(obj.data.polygons) == polys  # the user's faces, not the triangulation
     # a second run replaces our keys, never theirs
+    # ... and starts from the user's face, not from the frame of the first animation the scene shows
+    bpy.context.scene.frame_set(12)
     assert bpy.ops.scantalk.animate(text=TEXT, fps=FPS) == {"FINISHED"}
     assert [k.name for k in obj.data.shape_keys.key_blocks] == names
 

@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -79,14 +81,35 @@ def local_co(key_block: bpy.types.ShapeKey) -> np.ndarray:
     return co.reshape(-1, 3).astype(np.float64)
 
 
+@contextmanager
+def _without_our_animation(obj: bpy.types.Object) -> Iterator[None]:
+    """Mute our shape keys and cache modifier while the rest pose is read: a second run must start
+    from the user's face, not from the frame of the previous animation the scene shows."""
+    keys = obj.data.shape_keys
+    muted = [kb for kb in (keys.key_blocks if keys else []) if kb.name.startswith(PREFIX) and not kb.mute]
+    hidden = [m for m in obj.modifiers if m.name.startswith(PREFIX) and m.show_viewport]
+    for kb in muted:
+        kb.mute = True
+    for m in hidden:
+        m.show_viewport = False
+    try:
+        yield
+    finally:
+        for kb in muted:
+            kb.mute = False
+        for m in hidden:
+            m.show_viewport = True
+
+
 def build_request(context: bpy.types.Context, obj: bpy.types.Object, *, audio_path: str, text: str,
                   fps: float, apply_as: str, voice: str = "") -> dict[str, Any]:
     """The job request for ``obj`` (see :mod:`.job`): its evaluated mesh in world space x the
     scene's unit scale, n-gons triangulated (the object's own faces are not touched)."""
     scene = context.scene
-    dg = context.evaluated_depsgraph_get()
-    rest, tris = evaluated_mesh(obj, dg)
-    matrix = np.array(obj.evaluated_get(dg).matrix_world, dtype=np.float64)
+    with _without_our_animation(obj):
+        dg = context.evaluated_depsgraph_get()
+        rest, tris = evaluated_mesh(obj, dg)
+        matrix = np.array(obj.evaluated_get(dg).matrix_world, dtype=np.float64)
     unit = scene_unit_scale(scene)
     to_world_m = np.diag([unit, unit, unit, 1.0]) @ matrix
     world = rest @ to_world_m[:3, :3].T + to_world_m[:3, 3]
