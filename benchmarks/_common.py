@@ -178,6 +178,15 @@ def update_readme(name: str, text: str, readme: Path | None = None) -> Path:
     return path
 
 
+def save_json(path: Path, doc: dict) -> None:
+    """Write a benchmark result (the file the README tables are generated from), folders created, atomically."""
+    from scantalk.atomic import atomic_write_text
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, json.dumps(doc, indent=2) + "\n")
+
+
 def print_report(saved: Path, render: Callable[[dict], str], marker: str, *, update: bool) -> int:
     """``--report``: print ``render(json of saved)``; with ``update`` also write it between the README markers."""
     text = render(json.loads(Path(saved).read_text()))

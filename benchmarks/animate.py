@@ -370,8 +370,10 @@ def main() -> int:
     if args.merge:
         doc = merge_rows(json.loads(args.merge.read_text()), doc)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(doc, indent=2))
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from _common import save_json
+
+        save_json(args.json, doc)
     print(markdown(doc))
     return 0
 

@@ -14,7 +14,6 @@ prints the README's export table from a saved run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import tempfile
@@ -154,7 +153,10 @@ def main() -> int:
               "frames": args.frames, "rows": rows,
               "load_average": {"start": load_start, "end": list(os.getloadavg()), "cpus": os.cpu_count()}}
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+        sys.path.insert(0, str(Path(__file__).resolve().parent))
+        from _common import save_json
+
+        save_json(args.json, result)
     return 0
 
 

@@ -33,7 +33,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_report  # noqa: E402
+from _common import print_report, save_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANTALK_SHARED", REPO.parent / "shared"))
@@ -380,11 +380,10 @@ def main(argv: list[str] | None = None) -> int:
             result["cases"].append(row)
             print(json.dumps(row), file=sys.stderr, flush=True)
             if args.json:  # partial results survive an interrupted run
-                args.json.parent.mkdir(parents=True, exist_ok=True)
-                args.json.write_text(json.dumps(result, indent=2))
+                save_json(args.json, result)
     result["load_average_end"] = os.getloadavg()
     if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
+        save_json(args.json, result)
     _print_table(result)
     for f in tmpdir.iterdir():
         f.unlink()

@@ -57,6 +57,7 @@ from _common import (  # noqa: E402
     rss_mb,
     run_worker,
     print_report,
+    save_json,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -406,8 +407,7 @@ def main(argv: list[str] | None = None) -> int:
         },
     }
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        save_json(args.json, result)
     return 0
 
 

@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import print_report  # noqa: E402
+from _common import print_report, save_json  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SCANTALK_SHARED", REPO.parent / "shared"))
@@ -143,8 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     result = measure(args.positions)
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+        save_json(args.json, result)
     print(render(result))
     return 0
 

@@ -350,7 +350,7 @@ class Trainer:
                 pending = 0
                 gnorm = self._optimizer_step()
                 if weight > 0:
-                    self.log.write(self._rows("train", {**parts, "grad_norm": gnorm, "lr": cfg.optim.lr_at(self.step - 1)},
+                    self.log.write(self._rows("train", {**parts, "grad_norm": gnorm, "lr": self.optimizer.param_groups[0]["lr"]},
                                               dataset=sample["dataset"], sequence=sample["name"]))
                 self._after_step()
         if bar is not None:
