@@ -168,3 +168,37 @@ def test_a_fitted_scale_that_only_roughly_matches_a_unit_is_reported_as_a_guess(
     odd = estimate_alignment(1000.0 * head.vertices, head.faces)
     assert odd.units == "mm" and odd.alignment.scale == pytest.approx(0.001) and not odd.confident
     assert any("--units" in w for w in odd.warnings)
+
+
+@pytest.mark.parametrize("relative", ["data/meshes/flame/FLAME_sample.ply", "data/meshes/flame/FLAME_sample_remeshed.ply"])
+def test_an_upright_flame_file_is_trusted_without_a_pose_warning(shared_file, relative):
+    # the fit alone is unsure on FLAME (about 70 % of the reference face within 6 mm), but it lands
+    # within the snap angle of the file's own axes: the CLI must not tell the user to pass --up/--forward
+    mesh = read_mesh(shared_file(relative))
+    res = estimate_alignment(mesh.vertices, mesh.faces)
+    assert res.confident and "agrees with the file's axes" in res.method
+    assert not res.warnings
+    np.testing.assert_allclose(res.alignment.rotation, np.eye(3), atol=1e-9)
+
+
+def test_only_a_face_like_fit_near_the_files_axes_confirms_them():
+    from scipy.spatial.transform import Rotation
+
+    from scantalk.geometry.align import _confirms_file_axes
+    from scantalk.geometry.face import PoseFit, guess_units
+
+    metres = guess_units(np.array([[0.0, 0.0, 0.0], [0.2, 0.3, 0.2]]))
+    assert metres.scale_to_metres is not None
+
+    def fit(deg: float, inliers: float = 0.7, nose_mm: float = 30.0) -> PoseFit:
+        r = Rotation.from_euler("x", deg, degrees=True).as_matrix()
+        return PoseFit(1.0, r, np.zeros(3), 0.4, inliers, 1.0, 0.001, 0.01, "test",
+                       details={"nose_prominence_mm": nose_mm})
+
+    assert _confirms_file_axes(fit(8.0), metres)
+    assert not _confirms_file_axes(fit(25.0), metres)  # too far from the file's axes
+    assert not _confirms_file_axes(fit(2.0, inliers=0.5), metres)  # not enough of a face
+    assert not _confirms_file_axes(fit(2.0, nose_mm=5.0), metres)  # no nose: a dome, an egg
+    unknown = guess_units(np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 3.0]]))  # 4 units: no m / cm / mm size
+    assert unknown.scale_to_metres is None
+    assert not _confirms_file_axes(fit(2.0), unknown)  # an arbitrarily scaled file has no trusted frame

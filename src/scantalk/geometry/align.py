@@ -16,7 +16,8 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
 3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
    plane, profile search and ICP with scale against our procedural reference face), used when its
    confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD` (or, reported as unsure,
-   when it reaches :data:`UNSURE_FIT_MIN` and the mesh's own axes fit clearly worse). A fitted rotation within
+   when it reaches :data:`UNSURE_FIT_MIN` and the mesh's own axes fit clearly worse; or, trusted, when an
+   unsure but face-like fit lands within 15 degrees of the file's own axes: the two cues agree). A fitted rotation within
    15 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned, and captured faces
    differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
    templates, already in the model frame, fit 8.6-10.6 degrees off); the scale is
@@ -73,6 +74,9 @@ _AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
 #: by at least _UPRIGHT_GAP_MM (truncated cost): keeping the axes is then the worse bet
 UNSURE_FIT_MIN = 0.01
 _UPRIGHT_GAP_MM = 0.5
+#: an unsure fit near the file's own axes confirms them with at least this inlier share and nose (mm)
+_CONFIRM_INLIERS = 0.6
+_CONFIRM_NOSE_MM = 15.0
 
 
 @dataclass(frozen=True)
@@ -300,6 +304,15 @@ def estimate_alignment(
                      f"{fit.confidence:.2f}, {100 * fit.inliers:.0f} % of the reference face within 6 mm")
         if fit.confidence >= CONFIDENCE_THRESHOLD:
             return _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
+        if _confirms_file_axes(fit, extent_unit):
+            # two independent cues agree: the file's own axes (files are usually upright) and a fit
+            # that is a face (inliers, nose) landing within the snap angle of them
+            steps.append(f"the pose fit (confidence {fit.confidence:.2f}) agrees with the file's own axes within "
+                         f"{_SNAP_DEG:g} degrees: the mesh is taken as upright")
+            res = _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
+            return AlignmentResult(res.alignment, res.units, res.confident, res.steps, res.warnings,
+                                   confidence=fit.confidence, method=fit.method + " (agrees with the file's axes)",
+                                   pose=res.pose)
         if fit.confidence >= UNSURE_FIT_MIN and fit.details.get("upright_gap_mm", 0.0) >= _UPRIGHT_GAP_MM:
             # unsure, but the mesh's own axes fit clearly worse than the best fit: the fit is the
             # better bet (still reported as unsure, with the flags that fix it)
@@ -321,6 +334,18 @@ def estimate_alignment(
         return AlignmentResult(res.alignment, res.units, False, res.steps, res.warnings,
                                confidence=fit.confidence, method="axes (pose fit unsure)", pose=fit.to_dict())
     return res
+
+
+def _confirms_file_axes(fit: PoseFit, extent_unit: UnitsGuess) -> bool:
+    """True when an unsure fit still confirms the mesh's own pose: within :data:`_SNAP_DEG` of no
+    rotation, a metric-sized file (m, cm or mm from the extent), at least :data:`_CONFIRM_INLIERS` of
+    the reference face within 6 mm and a nose standing out by :data:`_CONFIRM_NOSE_MM`. A uniformly
+    random rotation lies that close to the identity in about 0.2 % of cases, so a wrong fit rarely
+    passes; an upright FLAME, VOCAset, BIWI or Multiface file (fitted 1-11 degrees off) does."""
+    return (extent_unit.scale_to_metres is not None
+            and rotation_angle_deg(fit.rotation, np.eye(3)) <= _SNAP_DEG
+            and fit.inliers >= _CONFIRM_INLIERS
+            and float(fit.details.get("nose_prominence_mm", 0.0)) >= _CONFIRM_NOSE_MM)
 
 
 def _place(v: np.ndarray, s: float, r: np.ndarray, unit_name: str, recentre: bool | None,
