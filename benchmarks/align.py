@@ -2,6 +2,7 @@
 
     python benchmarks/align.py [--json align.json] [--rotations 50] [--seed 0] [--full] [--jobs 2] [--update-readme]
     python benchmarks/align.py --seed 1 --cases-only --json cal.json   # the calibration run (no mouth/timing)
+    python benchmarks/align.py --cases-only --json a.json && python benchmarks/align.py --checks-into a.json --json a.json
 
 Every mesh in ``../shared/data/meshes`` (registered faces, other topologies, the raw scan, the
 statue, the bust; ``--full`` every VOCAset / BIWI_6 / Multiface subject, else 3 of each), crops
@@ -307,9 +308,18 @@ def main() -> int:
     ap.add_argument("--merge-into", type=Path, default=None,
                     help="rerun only --only meshes and replace them in this earlier JSON (mouth/timing kept)")
     ap.add_argument("--cases-only", action="store_true", help="skip the mouth checks and the timing (calibration)")
+    ap.add_argument("--checks-into", type=Path, default=None,
+                    help="run only the mouth checks and the timing and add them to this --cases-only JSON")
     a = ap.parse_args()
     if a.from_json:
         data = json.loads(a.from_json.read_text())
+    elif a.checks_into:
+        data = json.loads(a.checks_into.read_text())
+        data["mouth"], data["timing"] = mouth_checks(), timing()
+        if a.json:
+            from scantalk.atomic import atomic_write_text
+
+            atomic_write_text(a.json, json.dumps(data, indent=1))
     else:
         if not MESHES.is_dir():
             print(f"skipped: {MESHES} not found (set SCANTALK_SHARED)")

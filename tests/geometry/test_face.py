@@ -202,3 +202,23 @@ def test_only_a_face_like_fit_near_the_files_axes_confirms_them():
     unknown = guess_units(np.array([[0.0, 0.0, 0.0], [3.0, 4.0, 3.0]]))  # 4 units: no m / cm / mm size
     assert unknown.scale_to_metres is None
     assert not _confirms_file_axes(fit(2.0), unknown)  # an arbitrarily scaled file has no trusted frame
+
+
+@pytest.mark.parametrize("tilt_deg", [12.0, 18.0])
+def test_a_mirror_plane_seeded_off_is_refined_to_the_true_one(tilt_deg):
+    # the 200-direction grid is ~10 degrees apart and mirror ICP left planes 10-20 degrees off on some
+    # meshes (FLAME_sample_remeshed): the profile was then matched on an oblique section
+    from scipy.spatial import cKDTree
+
+    from scantalk.geometry.face.pose import _refine_plane
+    from scantalk.geometry.face.surface import sample_surface
+
+    head = procedural_head(seed=0, resolution=2500)
+    r = Rotation.random(random_state=3).as_matrix()
+    pts, _ = sample_surface(head.vertices @ r.T, head.faces, 4000, seed=0)
+    c0 = pts.mean(0)
+    x = (pts - c0) / np.sqrt(np.mean(np.sum((pts - c0) ** 2, axis=1)))
+    true_n = r @ np.array([1.0, 0.0, 0.0])
+    seed_n = Rotation.from_rotvec(np.radians(tilt_deg) * r @ np.array([0.0, 0.6, 0.8])).apply(true_n)
+    n, _ = _refine_plane(x, cKDTree(x), seed_n, float(np.median(x @ seed_n)))
+    assert np.degrees(np.arccos(min(1.0, abs(float(n @ true_n))))) < 3.0

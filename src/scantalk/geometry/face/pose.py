@@ -7,7 +7,9 @@ of the surface normalised to unit RMS radius (so nothing depends on the units):
 
 1. **symmetry planes**: 300 plane normals over a hemisphere, each scored by how well the
    mirrored sample lands on the surface (truncated nearest-neighbour distance), the best few
-   refined by mirror ICP (the plane that maps each point onto its mirror partner);
+   refined coarse to fine by a Nelder-Mead search over the plane (two tilts and the offset) on the
+   truncated mirror distance (the grid's 10-degree spacing and mirror ICP left planes 10-20 degrees
+   off on some meshes, and the profile then matched an oblique section);
 2. **profile search**: the surface's section by each plane is matched in 2D against the
    reference face's mid-sagittal profile (nose, lips, chin, forehead) over 36 angles x 2
    mirrorings x 9 scales x every section point as the nose tip, scored on a distance image;
@@ -30,6 +32,7 @@ from functools import lru_cache
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
+from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -129,6 +132,36 @@ def _mirror_cost(sub: np.ndarray, tree: cKDTree, n: np.ndarray, d: float, cap: f
     return float(np.minimum(dist, cap).mean()), idx
 
 
+def _refine_plane(x: np.ndarray, tree: cKDTree, n: np.ndarray, d: float, points: int = 700,
+                  caps: tuple[float, ...] = (0.12, 0.04)) -> tuple[np.ndarray, float]:
+    """Mirror plane (unit normal, offset) refined from a seed by minimising the mean squared truncated
+    distance of the mirrored sample to the surface (Nelder-Mead over two tilts and the offset), coarse
+    to fine: the wide first cap (in units of the sample's RMS radius) sees the optimum from a seed
+    10-20 degrees off, the narrow second one settles it to about a degree."""
+    sub = x[:points]  # the sample is in random order: its head is a uniform subset
+    for cap in caps:
+        a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
+        e1 = np.cross(n, a)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+
+        def plane(p: np.ndarray, n0: np.ndarray = n, d0: float = d, e1: np.ndarray = e1, e2: np.ndarray = e2
+                  ) -> tuple[np.ndarray, float]:
+            m = n0 + p[0] * e1 + p[1] * e2
+            return m / np.linalg.norm(m), d0 + p[2]
+
+        def cost(p: np.ndarray, cap: float = cap, plane=plane) -> float:
+            m, off = plane(p)
+            dist, _ = tree.query(sub - 2.0 * (sub @ m - off)[:, None] * m[None], distance_upper_bound=cap)
+            return float(np.mean(np.minimum(dist, cap) ** 2))
+
+        simplex = np.array([[0.0, 0.0, 0.0], [0.05, 0.0, 0.0], [0.0, 0.05, 0.0], [0.0, 0.0, 0.02]])
+        res = minimize(cost, np.zeros(3), method="Nelder-Mead",
+                       options={"xatol": 5e-4, "fatol": 1e-8, "initial_simplex": simplex})
+        n, d = plane(res.x)
+    return n, float(d)
+
+
 def _symmetry_planes(x: np.ndarray, tree: cKDTree, rng: np.random.Generator, keep: int = 3
                      ) -> list[tuple[np.ndarray, float, float]]:
     """Up to ``keep`` distinct mirror planes (normal, offset, cost) of the normalised sample ``x``."""
@@ -149,21 +182,7 @@ def _symmetry_planes(x: np.ndarray, tree: cKDTree, rng: np.random.Generator, kee
             break
     planes = []
     for i in seeds:
-        n, d = dirs[i].copy(), float(offsets[i])
-        for it in range(8):
-            c, idx = _mirror_cost(sub, tree, n, d, cap)
-            ok = idx < len(x)
-            s, q = sub[ok], x[idx[ok]]
-            diff = s - q
-            dist = np.linalg.norm(s - 2.0 * (s @ n - d)[:, None] * n - q, axis=1)
-            good = dist < max(2.5 * np.median(dist), 1e-6)
-            diff, mid = diff[good], 0.5 * (s[good] + q[good])
-            if len(diff) < 10:
-                break
-            w = np.linalg.eigh(diff.T @ diff)[1][:, -1]
-            n_new = w if w @ n > 0 else -w
-            d = float(np.median(mid @ n_new))
-            n = n_new / np.linalg.norm(n_new)
+        n, d = _refine_plane(x, tree, dirs[i].copy(), float(offsets[i]))
         c, _ = _mirror_cost(sub, tree, n, d, cap)
         planes.append((n, d, c))
     planes.sort(key=lambda p: p[2])
@@ -267,8 +286,11 @@ def _icp2d(prof: np.ndarray, tree: cKDTree, pts: np.ndarray, a_mat: np.ndarray, 
         h = (dst - dc).T @ (src - sc)
         uu, sig, vt = np.linalg.svd(h)
         fix = np.diag([1.0, np.sign(np.linalg.det(uu @ vt))])
-        rot = uu @ fix @ vt
-        k = float(np.trace(np.diag(sig) @ fix) / np.sum((src - sc) ** 2))
+        spread = float(np.sum((src - sc) ** 2))
+        k_new = float(np.trace(np.diag(sig) @ fix)) / spread if spread > 0 else 0.0
+        if not k_new > 0:  # a degenerate section (all pairs on one point): keep the last map
+            break
+        rot, k = uu @ fix @ vt, k_new
         t2 = dc - k * rot @ sc
     u = base @ (k * rot).T + t2
     d, _ = tree.query(u)
@@ -405,6 +427,8 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         o = n * d
         u = (sec - o) @ e
         for _, k, a_mat, t2 in _profile_candidates(u, rng, top=5):
+            if not (np.isfinite(k) and k > 0 and np.isfinite(a_mat).all()):
+                continue
             c_dir = e @ a_mat[:, 0] / k
             b_dir = e @ a_mat[:, 1] / k
             rot_fwd = np.stack([np.cross(b_dir, c_dir), b_dir, c_dir], 1)  # reference -> sample
