@@ -48,7 +48,7 @@ MESHES = SHARED / "data" / "meshes"
 UNITS = {"m": 1.0, "cm": 0.01, "mm": 0.001}
 ROT_TOL_DEG, SCALE_TOL = 10.0, 0.10
 #: the run the pose fit's confidence ramps were calibrated on (scantalk.geometry.face.pose)
-CALIBRATED_ON = "seed 1, 10 rotations per mesh"
+CALIBRATED_ON = "seed 1, 10 rotations per mesh, before the mirror-plane refinement (not re-calibrated since)"
 README_BEGIN, README_END = "<!-- pose-benchmark:begin -->", "<!-- pose-benchmark:end -->"
 
 
