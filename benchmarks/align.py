@@ -295,6 +295,46 @@ def markdown(data: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _measure(a: argparse.Namespace) -> dict[str, Any]:
+    """The run the arguments ask for: the pose cases (and, unless --cases-only, the mouth checks and the
+    timing), or with --checks-into only the checks and the timing added to a saved cases run."""
+    if a.checks_into:
+        data = json.loads(a.checks_into.read_text())
+        data["mouth"], data["timing"] = mouth_checks(), timing()
+        return data
+    cases = mesh_list(a.full)
+    if a.only:
+        keep = set(a.only.split(","))
+        cases = [c for c in cases if c["name"] in keep]
+    t0 = time.perf_counter()
+    load0 = os.getloadavg()
+    with get_context("spawn").Pool(a.jobs) as pool:
+        results = []
+        for r in pool.imap_unordered(run_mesh, [(c, a.rotations, a.seed) for c in cases]):
+            results.append(r)
+            ok = np.mean([c["ok"] for c in r["cases"]])
+            print(f"{r['name']}: {100 * ok:.0f} % ok, load {r['loadavg']:.1f}", file=sys.stderr, flush=True)
+    results.sort(key=lambda r: [c["name"] for c in cases].index(r["name"]))
+    data = {"settings": {"rotations": a.rotations, "full": a.full, "seed": a.seed, "rot_tol_deg": ROT_TOL_DEG,
+                         "scale_tol": SCALE_TOL, "calibrated_on": CALIBRATED_ON},
+            "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
+                        "loadavg_start": load0, "loadavg_end": os.getloadavg(),
+                        "wall_s": time.perf_counter() - t0},
+            "meshes": results, "summary": summarise(results)}
+    if a.merge_into:
+        old = json.loads(a.merge_into.read_text())
+        names = {r["name"] for r in results}
+        merged = [r for r in old["meshes"] if r["name"] not in names] + results
+        order = [c["name"] for c in mesh_list(old["settings"]["full"])]
+        merged.sort(key=lambda r: order.index(r["name"]) if r["name"] in order else len(order))
+        old["meshes"], old["summary"] = merged, summarise(merged)
+        old.setdefault("reruns", []).append({"meshes": sorted(names), "machine": data["machine"]})
+        data = old
+    elif not a.cases_only:
+        data["mouth"], data["timing"] = mouth_checks(), timing()
+    return data
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--json", type=Path, default=None)
@@ -313,47 +353,11 @@ def main() -> int:
     a = ap.parse_args()
     if a.from_json:
         data = json.loads(a.from_json.read_text())
-    elif a.checks_into:
-        data = json.loads(a.checks_into.read_text())
-        data["mouth"], data["timing"] = mouth_checks(), timing()
-        if a.json:
-            from scantalk.atomic import atomic_write_text
-
-            atomic_write_text(a.json, json.dumps(data, indent=1))
     else:
         if not MESHES.is_dir():
             print(f"skipped: {MESHES} not found (set SCANTALK_SHARED)")
             return 0
-        cases = mesh_list(a.full)
-        if a.only:
-            keep = set(a.only.split(","))
-            cases = [c for c in cases if c["name"] in keep]
-        t0 = time.perf_counter()
-        load0 = os.getloadavg()
-        with get_context("spawn").Pool(a.jobs) as pool:
-            results = []
-            for r in pool.imap_unordered(run_mesh, [(c, a.rotations, a.seed) for c in cases]):
-                results.append(r)
-                ok = np.mean([c["ok"] for c in r["cases"]])
-                print(f"{r['name']}: {100 * ok:.0f} % ok, load {r['loadavg']:.1f}", file=sys.stderr, flush=True)
-        results.sort(key=lambda r: [c["name"] for c in cases].index(r["name"]))
-        data = {"settings": {"rotations": a.rotations, "full": a.full, "seed": a.seed, "rot_tol_deg": ROT_TOL_DEG,
-                             "scale_tol": SCALE_TOL, "calibrated_on": CALIBRATED_ON},
-                "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
-                            "loadavg_start": load0, "loadavg_end": os.getloadavg(),
-                            "wall_s": time.perf_counter() - t0},
-                "meshes": results, "summary": summarise(results)}
-        if a.merge_into:
-            old = json.loads(a.merge_into.read_text())
-            names = {r["name"] for r in results}
-            merged = [r for r in old["meshes"] if r["name"] not in names] + results
-            order = [c["name"] for c in mesh_list(old["settings"]["full"])]
-            merged.sort(key=lambda r: order.index(r["name"]) if r["name"] in order else len(order))
-            old["meshes"], old["summary"] = merged, summarise(merged)
-            old.setdefault("reruns", []).append({"meshes": sorted(names), "machine": data["machine"]})
-            data = old
-        elif not a.cases_only:
-            data["mouth"], data["timing"] = mouth_checks(), timing()
+        data = _measure(a)
         if a.json:
             from scantalk.atomic import atomic_write_text
 

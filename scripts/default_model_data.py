@@ -166,6 +166,7 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
     summary = {"format": "scantalk-generic", "version": 1, "name": "scantalk-synth-lowres",
                "splits": {"train": train_names, "val": val_names, "test": []},
                "source": str(src), "copies": copies,
-               "vertices": {dk: int(len(t[2])) for dk, t in decimated.values()}}
+               # every decimated mesh, also those an earlier (resumed) run wrote
+               "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
     atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
     return summary

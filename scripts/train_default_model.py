@@ -104,21 +104,6 @@ def _initial_model(run: Path) -> Path:
     return out
 
 
-def _ply_vertex_counts(folder: Path) -> list[int]:
-    """Vertex counts of the decimated training meshes, from their PLY headers (the dataset index has none)."""
-    counts = []
-    for path in sorted(folder.glob("*.ply")):
-        with path.open("rb") as fh:
-            for raw in fh:
-                line = raw.decode("ascii", "replace").strip()
-                if line.startswith("element vertex"):
-                    counts.append(int(line.split()[-1]))
-                    break
-                if line == "end_header":
-                    break
-    return counts
-
-
 def stage_train(run: Path, max_steps: int = 0) -> None:
     init = _initial_model(run)
     cmd = ["scantalk", "train", str(CONFIG), "--out", str(run / "train"), "--no-progress", "--set", f"init_from={init}"]
@@ -177,7 +162,7 @@ def training_summary(run: Path) -> dict:
     val = [r for r in rows if r["split"] == "val" and r["key"] == "lve"]
     cfg = load_config(CONFIG)
     lowres = json.loads((run / "lowres" / "dataset.json").read_text())
-    verts = list(lowres.get("vertices", {}).values()) or _ply_vertex_counts(run / "lowres" / "meshes") or [0]
+    verts = list(lowres.get("vertices", {}).values()) or [0]
     aug = 0
     for name in lowres["splits"]["train"]:
         meta = json.loads((run / "lowres" / "sequences" / name / "meta.json").read_text())

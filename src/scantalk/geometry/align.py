@@ -38,7 +38,7 @@ put at z = 0.078 and the mean height of its frontal region at y = -0.01.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -310,9 +310,7 @@ def estimate_alignment(
             steps.append(f"the pose fit (confidence {fit.confidence:.2f}) agrees with the file's own axes within "
                          f"{_SNAP_DEG:g} degrees: the mesh is taken as upright")
             res = _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
-            return AlignmentResult(res.alignment, res.units, res.confident, res.steps, res.warnings,
-                                   confidence=fit.confidence, method=fit.method + " (agrees with the file's axes)",
-                                   pose=res.pose)
+            return replace(res, method=fit.method + " (agrees with the file's axes)")
         if fit.confidence >= UNSURE_FIT_MIN and fit.details.get("upright_gap_mm", 0.0) >= _UPRIGHT_GAP_MM:
             # unsure, but the mesh's own axes fit clearly worse than the best fit: the fit is the
             # better bet (still reported as unsure, with the flags that fix it)
