@@ -27,3 +27,16 @@ def test_estimate_is_linear_and_follows_threads_and_load():
     assert busy["seconds"] == pytest.approx(a["cpu_seconds"] * 3.0)  # a fair share of 2 cores among 6 threads
     two = estimate_cost(10_000, 300, threads=2, load=0.0, cores=2)
     assert two["seconds"] == pytest.approx(a["seconds"] / 2)
+
+
+def test_the_per_frame_term_runs_on_the_frame_workers():
+    """Beside a busy process the automatic plan keeps 1 intra-op thread but 2 frame workers: only the
+    decoder's (per vertex and frame) CPU time is shared over both cores."""
+    auto = estimate_cost(10_000, 300, load=1.0, cores=2)
+    one = estimate_cost(10_000, 300, threads=1, load=1.0, cores=2)
+    assert (auto["threads"], auto["frame_workers"], one["frame_workers"]) == (1, 2, 1)
+    assert auto["cpu_seconds"] == pytest.approx(one["cpu_seconds"])
+    assert one["seconds"] == pytest.approx(one["cpu_seconds"])  # 1 thread beside a load of 1: a whole core
+    per_frame = cost_constants()["cpu_per_vertex_frame_s"] * 10_000 * 300
+    # 2 workers beside a load of 1 get a fair 2/3 of the 2 cores: 4/3 of a core for the per-frame term
+    assert auto["seconds"] == pytest.approx(one["seconds"] - per_frame + per_frame * 3.0 / 4.0)

@@ -51,3 +51,16 @@ def test_apply_sets_torch_and_blas(monkeypatch):
         assert all(p["num_threads"] == 1 for p in threadpool_info())
     finally:
         torch.set_num_threads(old)
+
+
+def test_frame_workers_use_the_cores_and_follow_an_explicit_request(monkeypatch):
+    """Frame workers (independent Python threads, no shared OpenMP pool) use every usable core even
+    when the load keeps the intra-op threads at 1; ``--threads N`` sets both."""
+    monkeypatch.delenv(runtime.THREADS_ENV, raising=False)
+    busy = runtime.decide_threads(cores=2, load=1.0)
+    assert (busy.threads, busy.frame_workers) == (1, 2)
+    assert runtime.decide_threads(cores=4, load=0.0).frame_workers == 4
+    assert runtime.decide_threads(1, cores=2, load=0.0).frame_workers == 1
+    assert runtime.decide_threads(2, cores=2, load=9.0).frame_workers == 2
+    plan = runtime.apply_threads(runtime.decide_threads(1, cores=2, load=0.0))
+    assert runtime.current_plan() == plan

@@ -111,7 +111,7 @@ def animate_batch(
         try:
             if dest.exists() and not overwrite:
                 raise ConfigError(f"{dest}: already exists; pass --overwrite to replace it")
-            anim = animate(face, path, model=loaded, device=device, threads=plan.threads, **options)
+            anim = animate(face, path, model=loaded, device=device, threads=plan, **options)
             anim.save(dest, format=format.lstrip("."), overwrite=overwrite, **(save_options or {}))
         except ScanTalkError as exc:
             result.failed[str(path)] = str(exc)

@@ -7,8 +7,9 @@ CPU seconds and peak memory are linear in the mesh size V and in V x T (T frames
 
 with constants measured on this project's machine by ``benchmarks/calibrate_cost.py`` and stored,
 with the measurements they came from, in ``scantalk/assets/cost_model.json``. Wall time is the
-CPU time divided by the cores the job gets: ``min(threads, cores * threads / (load + threads))``
-(a fair share of the cores against the current load).
+CPU time divided by the cores the job gets: ``min(n, cores * n / (load + n))`` (a fair share of the
+cores against the current load), with n the threads for the per-frame term (the decoder, run by
+the plan's frame workers) and the intra-op threads for the rest.
 """
 
 from __future__ import annotations
@@ -47,9 +48,13 @@ def estimate_cost(num_vertices: int, num_frames: int, threads: int | None = None
     c = cost_constants()
     v, t = float(num_vertices), float(num_frames)
     windows = max(1, math.ceil(t / max(1, window_frames)))
-    cpu = (c["cpu_fixed_s"] + c["cpu_per_vertex_s"] * v + c["cpu_per_vertex_frame_s"] * v * t
-           + c["cpu_per_window_s"] * windows)
-    share = min(plan.threads, plan.cores * plan.threads / (plan.load + plan.threads))
+    per_frame = c["cpu_per_vertex_frame_s"] * v * t
+    rest = c["cpu_fixed_s"] + c["cpu_per_vertex_s"] * v + c["cpu_per_window_s"] * windows
+
+    def share(n: int) -> float:
+        return max(min(n, plan.cores * n / (plan.load + n)), 1e-3)
+
     memory = c["rss_base_mb"] + c["rss_per_vertex_mb"] * v + c["rss_per_vertex_frame_mb"] * v * t
-    return {"seconds": cpu / max(share, 1e-3), "cpu_seconds": cpu, "memory_mb": memory, "threads": plan.threads,
-            "load": plan.load}
+    return {"seconds": rest / share(plan.threads) + per_frame / share(plan.frame_workers),
+            "cpu_seconds": rest + per_frame, "memory_mb": memory, "threads": plan.threads,
+            "frame_workers": plan.frame_workers, "load": plan.load}

@@ -35,7 +35,7 @@ from scantalk.geometry.mesh import Mesh
 from scantalk.geometry.repair import repair_mesh
 from scantalk.nn.checkpoint import load_model
 from scantalk.nn.inference import model_operators, predict_displacements
-from scantalk.runtime import apply_threads
+from scantalk.runtime import ThreadPlan, apply_threads
 
 log = logging.getLogger(__name__)
 
@@ -194,6 +194,7 @@ def prepare_face(
     align = estimate_alignment(
         work.vertices, work.faces, scale=scale, units=units, up=up, forward=forward,
         matrix=transform, auto_orient=auto_orient, landmarks=_landmark_points(user_mesh, landmarks),
+        pose_cache=True,
     )
     report["alignment"] = align.to_dict()
     template = align.alignment.to_model(work.vertices)
@@ -237,8 +238,9 @@ def animate(
     max_vertices: int = DEFAULT_MAX_VERTICES,
     window_s: float = 20.0,
     overlap_s: float = 1.0,
+    encoder_window_s: float | None = None,
     progress: Callable[[int, int], None] | None = None,
-    threads: int | None = None,
+    threads: int | ThreadPlan | None = None,
 ) -> Animation:
     """Animate a face mesh from speech.
 
@@ -257,9 +259,12 @@ def animate(
         repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
         max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
         window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
+        encoder_window_s: the audio encoder's padded window in seconds (None = its full window, 30 s
+            for Whisper; see :func:`scantalk.nn.inference.encoder_window`).
         progress: called as ``progress(done, total)`` after each window.
         threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
-            (the usable cores minus the current load, so that shared cores are never oversubscribed).
+            (the usable cores minus the current load, so that shared cores are never oversubscribed),
+            or a :class:`~scantalk.runtime.ThreadPlan` already decided (a batch keeps one plan).
 
     Returns:
         an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
@@ -288,7 +293,7 @@ def animate(
     t_ops = time.perf_counter() - t_ops
     disp, timings = predict_displacements(
         model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
-        window_s=window_s, overlap_s=overlap_s, progress=progress,
+        window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, progress=progress,
     )
     timings["operators_s"] = t_ops
     vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check

@@ -10,7 +10,13 @@ cores). The rule (:func:`decide_threads`):
 * free cores = usable cores minus the 1-minute load average (the runnable work of everyone else),
   rounded to the nearest integer;
 * threads = free cores, at least 1 and at most the usable cores; worker processes = free cores
-  divided by the threads of each (at least 1).
+  divided by the threads of each (at least 1);
+* frame workers = the usable cores (automatic) or the threads asked for: the Python threads that
+  decode independent chunks of frames, each with ONE intra-op thread. They do not share an OpenMP
+  pool, so nothing spin-waits at a barrier: beside a CPU-bound process two of them take the same
+  time as one (measured on the decoder: 2.05-2.98 s serial, 2.08-2.41 s with 2 workers), and on
+  free cores they scale where torch's intra-op threads do not (row tiles of a few thousand rows are
+  too small to split: 2.3 s with 1 intra-op thread, 2.25 s with 2; 1.44-1.93 s with 2 frame workers).
 
 ``--threads N`` / ``SCANTALK_THREADS=N`` override it (then N is used as given, capped at the usable
 cores). :func:`apply_threads` sets torch (intra-op N, inter-op 1), every loaded BLAS/OpenMP pool
@@ -30,7 +36,8 @@ from typing import Any
 
 from scantalk.errors import ConfigError
 
-__all__ = ["ThreadPlan", "apply_threads", "available_cores", "cgroup_cpu_limit", "decide_threads", "load_average"]
+__all__ = ["ThreadPlan", "apply_threads", "available_cores", "cgroup_cpu_limit", "current_plan", "decide_threads",
+           "load_average"]
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +55,7 @@ class ThreadPlan:
     Attributes:
         threads: torch intra-op and BLAS threads.
         workers: worker processes a caller that fans out may start (each with ``threads`` threads).
+        frame_workers: Python threads that decode independent chunks of frames (one intra-op thread each).
         cores: usable cores (affinity and cgroup quota).
         load: the 1-minute load average when the decision was made.
         source: ``"auto"``, ``"--threads"`` or ``"SCANTALK_THREADS"``.
@@ -58,6 +66,7 @@ class ThreadPlan:
     cores: int
     load: float
     source: str
+    frame_workers: int = 1
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -128,12 +137,23 @@ def decide_threads(requested: int | None = None, *, cores: int | None = None, lo
         if n > n_cores:
             log.warning("%s %d is more than the %d usable cores: using %d", source, n, n_cores, threads)
         free = threads
+        frame_workers = threads
     else:
         source = "auto"
         free = int(math.floor(n_cores - now + 0.5))
         threads = min(max(free, 1), n_cores)
+        frame_workers = n_cores
     workers = max(1, max(free, 1) // threads)
-    return ThreadPlan(threads=threads, workers=workers, cores=n_cores, load=round(now, 2), source=source)
+    return ThreadPlan(threads=threads, workers=workers, cores=n_cores, load=round(now, 2), source=source,
+                      frame_workers=frame_workers)
+
+
+_current: ThreadPlan | None = None
+
+
+def current_plan() -> ThreadPlan:
+    """The plan last applied by :func:`apply_threads` in this process (a one-thread plan before any)."""
+    return _current if _current is not None else ThreadPlan(threads=1, workers=1, cores=1, load=0.0, source="default")
 
 
 def apply_threads(plan: ThreadPlan | int | None = None) -> ThreadPlan:
@@ -155,5 +175,7 @@ def apply_threads(plan: ThreadPlan | int | None = None) -> ThreadPlan:
     except RuntimeError:  # only settable before the first parallel work; harmless afterwards
         pass
     threadpool_limits(limits=plan.threads)
+    global _current
+    _current = plan
     log.debug("threads: %s", plan)
     return plan

@@ -7,8 +7,9 @@ windows of ``window_s`` seconds, each sharing ``lookahead_s`` seconds with the n
 that window k is neither the last window nor merged with it (``(k + 1) * H + merge_threshold``
 frames), and then frames ``[k*H, (k+1)*H)`` are final: every frame has seen at least ``lookahead_s``
 of future audio, and the output equals the offline windowed result with the same window settings
-(``scantalk.animate(..., window_s=W, overlap_s=O)``; tested to 1e-5). :meth:`FaceStream.close`
-computes the last window(s) and flushes the remaining frames.
+(``scantalk.animate(..., window_s=W, overlap_s=O, encoder_window_s=E)``; tested to 1e-5). The audio
+encoder runs on a short padded window (``encoder_window_s``, default 5 s; Whisper's own is 30 s).
+:meth:`FaceStream.close` computes the last window(s) and flushes the remaining frames.
 
 Latency (audio in -> frame out) of frame t is the wait for its window's audio plus that window's
 compute: between ``O + 4 frames`` and ``H + merge_threshold`` frames of audio, plus compute.
@@ -38,6 +39,7 @@ from scantalk.errors import AudioError, ConfigError
 from scantalk.frames import num_frames
 from scantalk.nn.inference import (
     blend_weights,
+    encoder_window,
     merge_threshold,
     predict_window,
     window_frames,
@@ -51,6 +53,9 @@ __all__ = ["FaceStream", "StreamStats", "file_chunks", "microphone_chunks", "pcm
 #: Default stream windows: 1.5 s windows with 0.5 s of look-ahead (1 s hop).
 DEFAULT_WINDOW_S = 1.5
 DEFAULT_LOOKAHEAD_S = 0.5
+#: Default padded window of the audio encoder in a stream (seconds): Whisper's full 30 s window
+#: would cost about 20 times a 1.5 s stream window's worth of attention, every window.
+DEFAULT_ENCODER_WINDOW_S = 5.0
 
 
 @dataclass
@@ -76,6 +81,8 @@ class FaceStream:
         fps: output frame rate.
         window_s, lookahead_s: the window and its overlap with the next (seconds); every frame sees
             at least ``lookahead_s`` of future audio; at most half the window.
+        encoder_window_s: the audio encoder's padded window (seconds; see
+            :func:`scantalk.nn.inference.encoder_window`); None = its full window (Whisper: 30 s).
         sample_rate, channels: what :meth:`feed` receives.
         device, threads: torch device and threads (None = :mod:`scantalk.runtime`'s choice).
         on_frames: called as ``on_frames(first_index, vertices (k, V, 3))`` when frames are final.
@@ -92,6 +99,7 @@ class FaceStream:
         fps: float = 30.0,
         window_s: float = DEFAULT_WINDOW_S,
         lookahead_s: float = DEFAULT_LOOKAHEAD_S,
+        encoder_window_s: float | None = DEFAULT_ENCODER_WINDOW_S,
         sample_rate: int = SAMPLE_RATE,
         channels: int = 1,
         device: str = "cpu",
@@ -111,6 +119,7 @@ class FaceStream:
         self.plan = apply_threads(threads)
         self.fps = float(fps)
         self.window_s, self.lookahead_s = float(window_s), float(lookahead_s)
+        self.encoder_window_s = encoder_window_s
         self.win, self.ovl = window_frames(self.fps, self.window_s, self.lookahead_s)
         self.hop = self.win - self.ovl
         self.threshold = merge_threshold(self.win, self.ovl)
@@ -240,8 +249,9 @@ class FaceStream:
         t0 = time.perf_counter()
         s0, s1 = window_samples(a, b, self.fps, self._num_samples())
         base = self._sample_base
-        disp, _, _ = predict_window(self.model, self.geometry, self.tops, self._audio[s0 - base : s1 - base], b - a,
-                                    self.device)
+        with encoder_window(self.model, self.encoder_window_s):
+            disp, _, _ = predict_window(self.model, self.geometry, self.tops, self._audio[s0 - base : s1 - base],
+                                        b - a, self.device)
         ramp_in = self.ovl if a > 0 else 0
         ramp_out = 0 if last else self.ovl
         w = blend_weights(b - a, ramp_in, ramp_out)

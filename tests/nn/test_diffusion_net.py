@@ -354,3 +354,46 @@ def test_fast_gradient_features_equal_tanh():
     got = fused._tanh_of_half_(s.clone())
     assert float((got.double() - torch.tanh(s.double() / 2)).abs().max()) < 3e-7
     assert bool(torch.isfinite(got).all())
+
+
+@pytest.mark.parametrize("workers", [1, 2, 3])
+def test_frame_workers_give_the_serial_result(workers):
+    """The inference path's frame chunks on several Python threads: the same frames, in order."""
+    ops = sphere_ops()
+    net = _randomized(DiffusionNet(10, 3, width=8, n_block=3, mlp_hidden=(8,)), seed=2)
+    per_vertex, per_frame = torch.randn(ops.num_vertices, 6), torch.randn(11, 4)
+    x = torch.cat([per_vertex[None].expand(11, -1, -1), per_frame[:, None].expand(-1, ops.num_vertices, -1)], -1)
+    ref = torch.stack([net(x[i], ops) for i in range(11)]).detach()  # autograd path, one frame at a time
+    net.infer_workers = workers
+    intra = torch.get_num_threads()
+    with torch.inference_mode():
+        got = net.forward_broadcast(per_vertex, per_frame, ops, frame_chunk=2)  # 6 chunks, a ragged last one
+        got_plain = net(x, ops, frame_chunk=4)
+    assert torch.get_num_threads() == intra  # restored after the parallel section
+    _close(got, ref)
+    _close(got_plain, ref)
+
+
+def test_inference_drops_only_modes_with_negligible_heat_coefficients():
+    ops = sphere_ops()  # k = 32
+    evals = ops.evals
+    times = torch.tensor([1e-2, 3e-2])  # exp(-lambda t): the top modes are below 1e-7 in both channels
+    coefs = dn.reference.heat_coefficients(evals, times)
+    k = dn.fused.significant_modes(coefs, 1e-7)
+    assert 1 < k < ops.k_eig
+    assert bool((coefs[k:] <= 1e-7).all()) and bool((coefs[k - 1] > 1e-7).any())  # up to the last significant
+    assert dn.fused.significant_modes(dn.reference.heat_coefficients(evals, torch.tensor([1e-2, 1e-5])), 1e-7) == 32
+    assert dn.fused.significant_modes(coefs, 0.0) == ops.k_eig
+    assert dn.fused.significant_modes(torch.zeros(5, 2), 1e-7) == 1
+    # a network whose blocks all diffuse far: the truncated fast path equals the full autograd path
+    net = _randomized(DiffusionNet(5, 4, width=8, n_block=2, mlp_hidden=(8,)), seed=3)
+    with torch.no_grad():
+        for blk in net.blocks:
+            blk.diffusion.diffusion_time.fill_(float(30.0 / evals[-1]))
+    kept = [dn.fused.significant_modes(dn.reference.heat_coefficients(evals, b.diffusion.times())) for b in net.blocks]
+    assert max(kept) < ops.k_eig
+    x = torch.randn(3, ops.num_vertices, 5)
+    slow = net(x, ops)
+    with torch.inference_mode():
+        fast = net(x, ops)
+    _close(fast, slow.detach())

@@ -44,6 +44,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a = p.add_argument_group("audio windows")
     a.add_argument("--window", type=float, default=20.0, help="audio window in seconds (default 20)")
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
+    a.add_argument("--encoder-window", type=float, default=None, metavar="S",
+                   help="padded window of the audio encoder in seconds (default: its own, 30 s for Whisper); "
+                        "shorter is faster on short clips and changes the output slightly")
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
     v.add_argument("--size", type=int, nargs="+", default=None, metavar="PX",
@@ -146,7 +149,8 @@ def _run_batch(args: argparse.Namespace) -> int:
     result = animate_batch(
         args.mesh, files, args.output, format=args.format or "npz", overwrite=args.overwrite, model=args.model,
         device=args.device, threads=args.threads, save_options=_save_options(args), on_done=report,
-        fps=args.fps, window_s=args.window, overlap_s=args.overlap, **alignment_options(args),
+        fps=args.fps, window_s=args.window, overlap_s=args.overlap, encoder_window_s=args.encoder_window,
+        **alignment_options(args),
     )
     summary = {"written": [str(p) for p in result.written], "failed": result.failed, "audio_s": result.audio_s,
                "wall_s": result.wall_s, "setup_s": result.setup_s}
@@ -202,6 +206,7 @@ def run(args: argparse.Namespace) -> int:
             **alignment_options(args),
             window_s=args.window,
             overlap_s=args.overlap,
+            encoder_window_s=args.encoder_window,
             progress=progress,
             threads=args.threads,
         )

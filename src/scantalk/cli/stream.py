@@ -47,6 +47,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     w.add_argument("--window", type=float, default=1.5, help="window in seconds (default 1.5)")
     w.add_argument("--lookahead", type=float, default=0.5,
                    help="future audio every frame sees = the windows' overlap, at most half the window (default 0.5)")
+    w.add_argument("--encoder-window", type=float, default=5.0, metavar="S",
+                   help="padded window of the audio encoder in seconds (Whisper's own: 30; default 5: much "
+                        "faster per stream window, a slightly different output)")
     i = p.add_argument_group("input")
     i.add_argument("--rate", type=int, default=16000, help="stdin PCM / microphone sample rate in Hz (default 16000)")
     i.add_argument("--channels", type=int, default=1, help="stdin PCM / microphone channels (default 1)")
@@ -96,7 +99,8 @@ def run(args: argparse.Namespace) -> int:
             raw.flush()
 
     stream = FaceStream(
-        args.mesh, args.model, fps=args.fps, window_s=args.window, lookahead_s=args.lookahead, sample_rate=rate,
+        args.mesh, args.model, fps=args.fps, window_s=args.window, lookahead_s=args.lookahead,
+        encoder_window_s=args.encoder_window, sample_rate=rate,
         channels=channels, device=args.device, threads=args.threads, on_frames=emit, keep=args.output is not None,
         **alignment_options(args),
     )
@@ -117,11 +121,13 @@ def run(args: argparse.Namespace) -> int:
     lat = stream.stats.latencies()
     summary = {
         "frames": int(lat.shape[0]), "fps": args.fps, "window_s": args.window, "lookahead_s": args.lookahead,
+        "encoder_window_s": args.encoder_window,
         "latency_s": {"mean": float(lat.mean()), "p95": float(np.percentile(lat, 95)), "max": float(lat.max()),
                       # sustained real time: the latency of the last 10 s is no larger than that of the first 10 s
                       "first_10s_mean": float(lat[: int(10 * args.fps)].mean()),
                       "last_10s_mean": float(lat[-int(10 * args.fps):].mean())},
         "compute_s": stream.stats.compute_s, "windows": stream.stats.windows, "threads": stream.plan.threads,
+        "frame_workers": stream.plan.frame_workers,
     }
     if args.output is not None:
         from scantalk.animation import Animation

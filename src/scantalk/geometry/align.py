@@ -51,6 +51,7 @@ from scantalk.geometry.face.pose import (
     fit_landmarks,
     rotation_angle_deg,
 )
+from scantalk.geometry.face.pose_cache import cached_pose
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.units import UNIT_SCALE, UnitsGuess, guess_units, snap_scale
 
@@ -262,6 +263,7 @@ def estimate_alignment(
     landmark_ids: np.ndarray | None = None,
     auto_orient: bool = True,
     recentre: bool | None = None,
+    pose_cache: bool = False,
 ) -> AlignmentResult:
     """Decide the transform that puts a face mesh into the model frame.
 
@@ -283,6 +285,8 @@ def estimate_alignment(
         auto_orient: fit the pose from the geometry (default); False keeps the given axes.
         recentre: force (True) or forbid (False) moving the mesh; default: move it only when it
             does not already sit in the model frame.
+        pose_cache: take the pose fit from (and store it in) the content-addressed cache of
+            :mod:`scantalk.geometry.face.pose_cache` (the same mesh is fitted once).
     """
     v = np.asarray(vertices, dtype=np.float64)
     if v.ndim != 2 or v.shape[1] != 3 or v.shape[0] < 3 or not np.isfinite(v).all():
@@ -299,8 +303,9 @@ def estimate_alignment(
         return _from_landmarks(v, landmarks, landmark_ids, given, extent_unit, steps, warnings)
     fit: PoseFit | None = None
     if auto_orient and up is None and forward is None and len(v) >= 20:
-        fit = estimate_pose(v, faces)
-        steps.append(f"pose fit ({fit.method}, {fit.candidates} hypotheses, {fit.seconds:.2f} s): confidence "
+        fit = cached_pose(v, faces) if pose_cache else estimate_pose(v, faces)
+        took = "from the cache" if fit.details.get("cache") == "hit" else f"{fit.seconds:.2f} s"
+        steps.append(f"pose fit ({fit.method}, {fit.candidates} hypotheses, {took}): confidence "
                      f"{fit.confidence:.2f}, {100 * fit.inliers:.0f} % of the reference face within 6 mm")
         if fit.confidence >= CONFIDENCE_THRESHOLD:
             return _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)

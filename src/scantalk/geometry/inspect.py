@@ -197,7 +197,7 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
 def _pose(v: np.ndarray, f: np.ndarray | None, info: dict[str, Any], warnings: list[str]) -> Any:
     """Run the alignment the animation pipeline runs; put its pose, units and confidence in ``info``."""
     try:
-        align = estimate_alignment(v, f)
+        align = estimate_alignment(v, f, pose_cache=True)
     except MeshError as exc:
         info["pose"] = {"error": str(exc)}
         return None

@@ -8,13 +8,15 @@ config's ``k_eig``, ``operator_method`` and ``eps_mode``) and the same number of
 from __future__ import annotations
 
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 import torch
 
 from scantalk.constants import SAMPLE_RATE
+from scantalk.errors import ConfigError
 from scantalk.frames import num_frames
 from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
@@ -22,6 +24,7 @@ from scantalk.nn.diffusion_net import TorchOperators
 
 __all__ = [
     "blend_weights",
+    "encoder_window",
     "merge_threshold",
     "predict_window",
     "window_frames",
@@ -97,6 +100,35 @@ def window_samples(a: int, b: int, fps: float, num_samples: int) -> tuple[int, i
     return int(round(a / fps * SAMPLE_RATE)), min(int(round(b / fps * SAMPLE_RATE)), int(num_samples))
 
 
+#: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
+_POSITIONS_PER_S = 50
+
+
+@contextmanager
+def encoder_window(model: Any, seconds: float | None) -> Iterator[None]:
+    """Within the block, the model's audio encoder encodes audio that fits in ``seconds`` as ONE padded
+    window of that length instead of its full window (Whisper: 30 s, 1500 positions), then restores it.
+
+    None keeps the full window (what the training features use). A shorter window is several times
+    faster on short audio (streaming windows of a second or two) and changes the output a little
+    (the attention sees less padding; ``benchmarks/whisper_window.py`` measures how much). Encoders
+    without a fixed window (HuBERT, wav2vec 2.0, WavLM) ignore it.
+    """
+    enc = getattr(model, "audio_encoder", None)
+    if seconds is None or not hasattr(enc, "inference_positions"):
+        yield
+        return
+    if not (np.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"the encoder window must be a positive number of seconds, got {seconds}")
+    full = int(enc.config.max_source_positions)
+    old = enc.inference_positions
+    enc.inference_positions = min(full, max(1, int(round(seconds * _POSITIONS_PER_S))))
+    try:
+        yield
+    finally:
+        enc.inference_positions = old
+
+
 def predict_window(model: Any, geometry: torch.Tensor, tops: TorchOperators, waveform: np.ndarray,
                    frames: int, device: str = "cpu") -> tuple[np.ndarray, float, float]:
     """One window: (frames, V, 3) float32 model-frame displacements of a waveform slice, and the
@@ -120,6 +152,7 @@ def predict_displacements(
     device: str = "cpu",
     window_s: float = 20.0,
     overlap_s: float = 1.0,
+    encoder_window_s: float | None = None,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Model-frame displacements (T, V, 3) float32 for a (V, 3) template in metres.
@@ -133,6 +166,7 @@ def predict_displacements(
         operators: precomputed :func:`model_operators` of the template (computed when None).
         window_s, overlap_s: long audio runs in windows of ``window_s`` seconds whose
             ``overlap_s`` overlaps are cross-faded linearly, so memory is bounded by the window.
+        encoder_window_s: the audio encoder's padded window (see :func:`encoder_window`); None = its full one.
         progress: called as ``progress(done, total)`` after each window.
 
     Returns:
@@ -150,7 +184,7 @@ def predict_displacements(
     weight = np.zeros(total, dtype=np.float32)
     t1 = time.perf_counter()
     tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
-    with torch.inference_mode():
+    with torch.inference_mode(), encoder_window(model, encoder_window_s):
         geometry = model.encode_mesh(tmpl, tops)
         timings["mesh_encoder_s"] = time.perf_counter() - t1
         audio_s = decode_s = 0.0

@@ -245,7 +245,7 @@ def create_app(settings: ServeSettings) -> FastAPI:
             info["file"] = label
             alignment: dict[str, Any] = {}
             if not m.is_point_cloud:
-                est = estimate_alignment(m.vertices, m.faces)
+                est = estimate_alignment(m.vertices, m.faces, pose_cache=True)
                 alignment = est.to_dict()
                 info["warnings"] = list(info.get("warnings", [])) + list(est.warnings)
             text = format_report(info)

@@ -31,8 +31,6 @@ from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
-from scipy.ndimage import distance_transform_edt
-from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -138,6 +136,8 @@ def _refine_plane(x: np.ndarray, tree: cKDTree, n: np.ndarray, d: float, points:
     distance of the mirrored sample to the surface (Nelder-Mead over two tilts and the offset), coarse
     to fine: the wide first cap (in units of the sample's RMS radius) sees the optimum from a seed
     10-20 degrees off, the narrow second one settles it to about a degree."""
+    from scipy.optimize import minimize  # here, not at import: a cached fit never needs it (start-up)
+
     sub = x[:points]  # the sample is in random order: its head is a uniform subset
     for cap in caps:
         a = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
@@ -210,6 +210,8 @@ def _profile_candidates(section2d: np.ndarray, rng: np.random.Generator, top: in
     ``u = A @ (z, y) + t2`` maps reference profile points (metres) to section coordinates;
     ``k`` is the scale (section units per metre).
     """
+    from scipy.ndimage import distance_transform_edt  # here, not at import (start-up)
+
     ref = reference_face()
     prof = ref.profile[::3]
     prof = prof[prof[:, 1] < 0.05]  # chin to brow: the forehead varies too much between people

@@ -18,7 +18,9 @@ runs the decoder on concat(geometry[v], audio[t]) without building that input.
 from __future__ import annotations
 
 import math
+import threading
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -30,6 +32,7 @@ from scantalk.errors import ConfigError, MeshError, OperatorError
 from scantalk.nn.diffusion_net import reference
 from scantalk.nn.diffusion_net.operators import StackedGradient, TorchOperators
 from scantalk.nn.diffusion_net.reference import heat_coefficients
+from scantalk.runtime import current_plan
 
 __all__ = ["DiffusionNet", "DiffusionNetBlock", "Workspace"]
 
@@ -77,6 +80,23 @@ def _gradient_features(gx: torch.Tensor, gy: torch.Tensor, weights: tuple[torch.
     s = gx * both[:, :c]
     s.addcmul_(gy, both[:, c:])
     return s.tanh_()
+
+
+#: heat coefficients exp(-lambda t) below this are dropped by the inference path (see significant_modes)
+MODE_TOLERANCE = 1e-7
+
+
+def significant_modes(coefs: torch.Tensor, tol: float = MODE_TOLERANCE) -> int:
+    """How many leading eigenmodes the diffusion of the inference path keeps: up to the last whose
+    heat coefficient exp(-lambda_k t_c) exceeds ``tol`` for some channel c.
+
+    A dropped mode adds less than ``tol`` times its spectral component, below float32 rounding
+    (about 6e-8 relative, and a 5k-vertex projection accumulates more), so the result is the
+    untruncated one to rounding; blocks that learned long diffusion times keep far fewer than k
+    modes (on the default model, about half in two of the four decoder blocks).
+    """
+    keep = torch.nonzero((coefs > tol).any(dim=1))
+    return int(keep.max()) + 1 if keep.numel() else 1
 
 
 def _tanh_of_half_(s: torch.Tensor) -> torch.Tensor:
@@ -182,13 +202,13 @@ class DiffusionNetBlock(reference.DiffusionNetBlock):
     def forward_infer(self, x: torch.Tensor, ops: TorchOperators, ws: Workspace, out: torch.Tensor) -> torch.Tensor:
         """Inference version of :meth:`forward`: x (V, b, C) -> out (V, b, C) (a caller's buffer)."""
         v, b, c = x.shape
-        k = ops.k_eig
         coefs = heat_coefficients(ops.evals, self.diffusion.times())
+        k = significant_modes(coefs)
         spec = ws.get("spec", (k, b * c))
-        torch.mm(ops.evecs_t_mass, x.view(v, b * c), out=spec)
-        spec.view(k, b, c).mul_(coefs[:, None, :])
+        torch.mm(ops.evecs_t_mass[:k], x.view(v, b * c), out=spec)
+        spec.view(k, b, c).mul_(coefs[:k, None, :])
         xd = ws.get("xd", (v, b * c))
-        torch.mm(ops.evecs, spec, out=xd)
+        torch.mm(ops.evecs[:, :k], spec, out=xd)
         xd3 = xd.view(v, b, c)
         wts = self._infer_weights()
         step = self._tile_step(b)
@@ -328,6 +348,8 @@ class DiffusionNet(reference.DiffusionNet):
         super().__init__(c_in, c_out, width, n_block, mlp_hidden, dropout)
         self.frame_chunk = int(frame_chunk)
         self.checkpoint_chunks = bool(checkpoint_chunks)
+        #: frame workers of the inference path (None = the applied thread plan's, see _frame_workers)
+        self.infer_workers: int | None = None
 
     # -- checks ----------------------------------------------------------------------------------
 
@@ -357,6 +379,14 @@ class DiffusionNet(reference.DiffusionNet):
             h = block(h, ops, trace, f"block{i}_")
         return self.last_lin(h).transpose(0, 1)
 
+    def _frame_workers(self, ops: TorchOperators) -> int:
+        """Frame workers of the inference path: ``infer_workers`` if set, else the applied thread plan's
+        (:func:`scantalk.runtime.current_plan`); 1 off the CPU (a GPU runs one stream of kernels)."""
+        if ops.device.type != "cpu":
+            return 1
+        n = self.infer_workers if self.infer_workers is not None else current_plan().frame_workers
+        return max(1, int(n))
+
     def _chunk_infer(self, first_infer: Any, b: int, ops: TorchOperators, ws: Workspace) -> torch.Tensor:
         shape = (ops.num_vertices, b, self.width)
         h = first_infer(ws, ws.get("act0", shape))
@@ -371,9 +401,17 @@ class DiffusionNet(reference.DiffusionNet):
             raise ConfigError(f"frame_chunk must be >= 1, got {chunk}")
         outs = []
         if self._fast_path(trace):
+            workers = min(self._frame_workers(ops), batch)
+            if workers > 1:
+                # equal chunks, as many rounds as `chunk` needs: 45 frames on 2 workers run as 4 x 12,
+                # not 16 + 16 + 13 (three rounds' work in two rounds, one worker idle in the second)
+                rounds = -(-batch // (chunk * workers))
+                size = -(-batch // (rounds * workers))
+                spans = [(s, min(batch, s + size)) for s in range(0, batch, size)]
+                return torch.cat(_parallel_chunks(self, first_infer_for, spans, ops, workers), 0)
+            spans = [(s, min(batch, s + chunk)) for s in range(0, batch, chunk)]
             ws = Workspace(ops.device, ops.dtype)
-            for s in range(0, batch, chunk):
-                e = min(batch, s + chunk)
+            for s, e in spans:
                 outs.append(self._chunk_infer(first_infer_for(s, e), e - s, ops, ws))
         else:
             use_ckpt = self.checkpoint_chunks and torch.is_grad_enabled() and trace is None
@@ -497,6 +535,34 @@ class DiffusionNet(reference.DiffusionNet):
             + sum(a * b for a, b in zip(sizes[:-1], sizes[1:])) * v * 2
         )
         return int(self.n_block * per_block + v * (self.c_in * c + c * self.c_out) * 2)
+
+
+def _parallel_chunks(net: DiffusionNet, first_infer_for: Any, spans: list[tuple[int, int]], ops: TorchOperators,
+                     workers: int) -> list[torch.Tensor]:
+    """The inference path's frame chunks on ``workers`` Python threads, each with its own workspace.
+
+    Chunks are independent (frames share only the operators and weights, read-only), so the result is
+    the serial one exactly. torch runs ONE intra-op thread meanwhile: the workers are the parallelism,
+    and one OpenMP pool shared by concurrent callers would spin-wait at its barriers (see
+    :mod:`scantalk.runtime`). Each worker takes the next chunk when it is done with one, so a core that
+    another process slows down just decodes fewer chunks.
+    """
+    local = threading.local()
+
+    def run(span: tuple[int, int]) -> torch.Tensor:
+        ws = getattr(local, "ws", None)
+        if ws is None:
+            ws = local.ws = Workspace(ops.device, ops.dtype)
+        with torch.inference_mode():  # grad mode is per thread
+            return net._chunk_infer(first_infer_for(*span), span[1] - span[0], ops, ws)
+
+    intra = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=workers, thread_name_prefix="scantalk-frames") as pool:
+            return list(pool.map(run, spans))
+    finally:
+        torch.set_num_threads(intra)
 
 
 def _collect(lists: dict[str, list[torch.Tensor]]) -> dict[str, torch.Tensor]:
