@@ -107,8 +107,10 @@ def repeat(name: str, cmds: list[list[str]], env: dict[str, str], cwd: Path, n: 
     try:
         doc = json.loads(med["stdout"])
         row["threads"] = doc.get("runtime", {}).get("threads")
+        row["frame_workers"] = doc.get("runtime", {}).get("frame_workers", doc.get("frame_workers"))
         row["report"] = {k: doc[k] for k in ("timings", "latency_s", "frames", "windows", "audio_s", "wall_s",
-                                              "setup_s", "compute_s", "threads") if k in doc}
+                                              "setup_s", "compute_s", "threads", "frame_workers",
+                                              "encoder_window_s") if k in doc}
     except (json.JSONDecodeError, TypeError):
         pass
     if audio_s:
@@ -266,6 +268,20 @@ LABELS = {
 }
 
 
+def _encoder_window(row: dict[str, Any]) -> str:
+    e = row.get("report", {}).get("encoder_window_s")
+    return f", audio-encoder window {e:g} s" if e else ""
+
+
+def _threads(row: dict[str, Any]) -> str:
+    """The threads column: intra-op threads, and the decoder's frame workers where the run reported them."""
+    threads = row.get("threads") or row.get("report", {}).get("threads")
+    workers = row.get("frame_workers") or row.get("report", {}).get("frame_workers")
+    if threads is None:
+        return "-"
+    return f"{threads} / {workers}" if workers else str(threads)
+
+
 def markdown(doc: dict[str, Any]) -> str:
     """The README table (and the streaming and thread lines) from the benchmark's JSON."""
     rows = doc["rows"]
@@ -274,7 +290,7 @@ def markdown(doc: dict[str, Any]) -> str:
         "column is what the machine carried (1-minute average before -> after the case). Whole processes, "
         "spawn to exit; median of the runs listed.",
         "",
-        "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | threads | load | target |",
+        "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | threads / frame workers | load | target |",
         "|---|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
@@ -284,7 +300,7 @@ def markdown(doc: dict[str, Any]) -> str:
         again = f" (re-run {r['measured']})" if r.get("measured", doc["date"]) != doc["date"] else ""
         out.append(
             f"| {LABELS.get(r['case'], r['case'])}{again} | {r['runs']} | {r['wall_s']:.2f} ({each}) | {rtf} | "
-            f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {r.get('threads') or r.get('report', {}).get('threads') or '-'} | "
+            f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {_threads(r)} | "
             f"{r['load_before']:.1f} -> {r['load_after']:.1f} | {target} |"
         )
     stream = next((r for r in rows if r["case"] == "stream_60s"), None)
@@ -293,7 +309,8 @@ def markdown(doc: dict[str, Any]) -> str:
         la = stream["lookahead_s"]
         beyond = lat["max"] - la
         out += ["", (
-            f"Streaming (60 s of speech read in real time, window {stream['window_s']:g} s, look-ahead {la:g} s): "
+            f"Streaming (60 s of speech read in real time, window {stream['window_s']:g} s, look-ahead {la:g} s"
+            f"{_encoder_window(stream)}): "
             f"latency audio -> frame mean {lat['mean']:.2f} s, p95 {lat['p95']:.2f} s, max {lat['max']:.2f} s, i.e. "
             f"{beyond:.2f} s beyond the look-ahead (target <= 0.5 s: {'met' if beyond <= 0.5 else 'missed'}); "
             f"compute {stream['report'].get('compute_s', float('nan')):.1f} s for 60 s of audio; mean latency of the "
@@ -312,7 +329,8 @@ def markdown(doc: dict[str, Any]) -> str:
         one, two = th.get(f"threads_1{busy}"), th.get(f"threads_2{busy}")
         if one and two:
             ratio = two["wall_s"] / one["wall_s"]
-            lines.append(f"{'beside a busy process' if busy else 'alone'}: 2 threads / 1 thread = {ratio:.2f}")
+            lines.append(f"{'beside a busy process' if busy else 'alone'}: 2 threads / 1 thread = {ratio:.2f} "
+                         f"(rule: at most 1.10: {'met' if ratio <= 1.10 else 'missed'})")
     auto = th.get("threads_auto_busy")
     one = th.get("threads_1_busy")
     if auto and one:

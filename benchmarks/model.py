@@ -416,11 +416,11 @@ def render(r: dict[str, Any]) -> str:
             f"{_fmt(c.get('decoder_ms_per_frame'), '.1f')} | {_fmt(c.get('audio_s'))} | {with_cpu(c, 'default_s')} | "
             f"{split} | {_fmt(c.get('train_step_s'))} | {_fmt(c.get('train_peak_rss_mb'), '.0f')} | "
             f"{_fmt(c.get('load_average'), '.1f')} |")
-    floor_ms = {k: round(v, 1) for k, v in r["floor_ms_per_frame"].items()}
+    rates = ", ".join(f"{r['sgemm_gflops'][k]:.0f} GFLOP/s with {k} thread(s) -> {v:.1f} ms per frame"
+                      for k, v in r["floor_ms_per_frame"].items())
     lines.append("")
     lines.append(f"Decoder floor: {r['floor_gflop_per_frame']:.3f} GFLOP per frame (the dense baseline does "
-                 f"{r['dense_baseline_gflop_per_frame']:.1f}); at the measured SGEMM rate "
-                 f"({ {k: round(v) for k, v in r['sgemm_gflops'].items()} } GFLOP/s by threads) that is {floor_ms} ms per frame.")
+                 f"{r['dense_baseline_gflop_per_frame']:.1f}); at the measured SGEMM rate ({rates}).")
     for c in r["cases"]:
         if "end_to_end_s" in c:
             lines.append(f"{c['mesh']} ({c['input_vertices']} -> {c['vertices']} v), {c['threads']} thread(s): repair "
