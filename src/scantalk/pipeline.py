@@ -33,8 +33,7 @@ from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_ti
 from scantalk.geometry.io import read_mesh
 from scantalk.geometry.mesh import Mesh
 from scantalk.geometry.repair import repair_mesh
-from scantalk.nn.checkpoint import load_model
-from scantalk.nn.inference import model_operators, predict_displacements
+from scantalk.nn.windows import model_operators
 from scantalk.runtime import ThreadPlan, apply_threads
 
 log = logging.getLogger(__name__)
@@ -208,8 +207,44 @@ def prepare_face(
     return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report)
 
 
+#: ``engine="auto"`` runs the numpy engine for audio up to this long (seconds): it saves the torch
+#: import (about 2 s) but decodes frames more slowly, so longer audio goes to torch
+#: (``benchmarks/animate.py`` measures both)
+NUMPY_ENGINE_MAX_S = 20.0
+ENGINES = ("auto", "torch", "numpy")
+
+
+def numpy_engine(model: Any, device: str, engine: str, duration_s: float) -> Any:
+    """The numpy engine (:mod:`scantalk.nn.lite`) for this job, or None for the torch path.
+
+    ``engine``: ``"torch"`` never, ``"numpy"`` whenever it can run the model (else a ConfigError),
+    ``"auto"`` on the CPU for a checkpoint directory (None = the embedded default) it can run and
+    audio up to :data:`NUMPY_ENGINE_MAX_S`.
+    """
+    if engine not in ENGINES:
+        raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
+    if engine == "torch":
+        return None
+    path = default_model_path() if model is None else model if isinstance(model, (str, Path)) else None
+    lite = None
+    if path is not None and Path(path).is_dir() and device == "cpu":
+        from scantalk.nn.lite import load_lite_model
+
+        lite = load_lite_model(path)
+    if engine == "numpy":
+        if lite is None:
+            raise ConfigError(
+                "the numpy engine runs checkpoint directories with the default model's architecture (Whisper "
+                "tiny.en, BiLSTM) on the CPU, once the Whisper conversion is cached (run once with --engine torch); "
+                f"it cannot run {model if model is not None else 'this model'} on {device}"
+            )
+        return lite
+    return lite if duration_s <= NUMPY_ENGINE_MAX_S else None
+
+
 def resolve_model(model: Any, device: str = "cpu") -> Any:
     """A loaded model (None = the embedded default, a path = a checkpoint) on ``device``, in eval mode."""
+    from scantalk.nn.checkpoint import load_model
 
     if model is None:
         model = load_model(default_model_path())
@@ -241,6 +276,7 @@ def animate(
     encoder_window_s: float | None = None,
     progress: Callable[[int, int], None] | None = None,
     threads: int | ThreadPlan | None = None,
+    engine: str = "auto",
 ) -> Animation:
     """Animate a face mesh from speech.
 
@@ -265,6 +301,8 @@ def animate(
         threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
             (the usable cores minus the current load, so that shared cores are never oversubscribed),
             or a :class:`~scantalk.runtime.ThreadPlan` already decided (a batch keeps one plan).
+        engine: ``"auto"`` (default), ``"torch"`` or ``"numpy"``: see :func:`numpy_engine`. Both engines
+            compute the same function (tested to float32 rounding); numpy skips importing torch.
 
     Returns:
         an :class:`Animation` with (T, V, 3) float32 vertices in the input's frame, units and
@@ -273,9 +311,10 @@ def animate(
     t_start = time.perf_counter()
     if fps <= 0 or not np.isfinite(fps):
         raise ConfigError(f"fps must be a positive number, got {fps}")
-    plan = apply_threads(threads)
     waveform, audio_path = _load_waveform(audio, text, voice)
     duration = waveform.shape[0] / SAMPLE_RATE
+    lite = numpy_engine(model, device, engine, duration)
+    plan = apply_threads(threads, torch_too=lite is None)
     face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
         mesh, duration_s=duration, fps=fps, scale=scale, units=units, up=up, forward=forward,
         transform=transform, auto_orient=auto_orient, landmarks=landmarks, repair=repair,
@@ -287,14 +326,28 @@ def animate(
     if float(np.abs(waveform).max(initial=0.0)) < 1e-4:
         report["warnings"].append("silent audio: the face will stay (almost) neutral")
         log.warning(report["warnings"][-1])
-    model = resolve_model(model, device)
-    t_ops = time.perf_counter()
-    operators = face.model_operators(model)
-    t_ops = time.perf_counter() - t_ops
-    disp, timings = predict_displacements(
-        model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
-        window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, progress=progress,
-    )
+    report["runtime"]["engine"] = "numpy" if lite is not None else "torch"
+    if lite is not None:
+        from scantalk.nn.lite import predict_displacements as predict_numpy
+
+        t_ops = time.perf_counter()
+        operators = face.model_operators(lite)
+        t_ops = time.perf_counter() - t_ops
+        disp, timings = predict_numpy(
+            lite, face.template, operators, waveform, fps, window_s=window_s, overlap_s=overlap_s,
+            encoder_window_s=encoder_window_s, workers=plan.frame_workers, progress=progress,
+        )
+    else:
+        from scantalk.nn.inference import predict_displacements
+
+        model = resolve_model(model, device)
+        t_ops = time.perf_counter()
+        operators = face.model_operators(model)
+        t_ops = time.perf_counter() - t_ops
+        disp, timings = predict_displacements(
+            model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
+            window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, progress=progress,
+        )
     timings["operators_s"] = t_ops
     vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check
     timings["total_s"] = time.perf_counter() - t_start

@@ -30,6 +30,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import sys
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
@@ -156,24 +157,28 @@ def current_plan() -> ThreadPlan:
     return _current if _current is not None else ThreadPlan(threads=1, workers=1, cores=1, load=0.0, source="default")
 
 
-def apply_threads(plan: ThreadPlan | int | None = None) -> ThreadPlan:
+def apply_threads(plan: ThreadPlan | int | None = None, *, torch_too: bool = True) -> ThreadPlan:
     """Decide (unless a plan is given) and apply: torch, loaded BLAS/OpenMP pools, child-process variables.
 
     Args:
         plan: a :class:`ThreadPlan`, a requested thread count (0/None = automatic).
+        torch_too: also set torch's pools (importing torch); False for the torch-free numpy engine,
+            which leaves torch alone unless it is already imported.
     """
     if not isinstance(plan, ThreadPlan):
         plan = decide_threads(plan)
     for var in THREAD_VARS:
         os.environ[var] = str(plan.threads)
-    import torch
     from threadpoolctl import threadpool_limits
 
-    torch.set_num_threads(plan.threads)
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # only settable before the first parallel work; harmless afterwards
-        pass
+    if torch_too or "torch" in sys.modules:
+        import torch
+
+        torch.set_num_threads(plan.threads)
+        try:
+            torch.set_num_interop_threads(1)
+        except RuntimeError:  # only settable before the first parallel work; harmless afterwards
+            pass
     threadpool_limits(limits=plan.threads)
     global _current
     _current = plan

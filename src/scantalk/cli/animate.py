@@ -44,6 +44,10 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a = p.add_argument_group("audio windows")
     a.add_argument("--window", type=float, default=20.0, help="audio window in seconds (default 20)")
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
+    a.add_argument("--engine", choices=["auto", "torch", "numpy"], default="auto",
+                   help="inference engine: numpy (no torch import: seconds faster to start; the default model on "
+                        "the CPU), torch (every model, GPUs), auto (numpy for the default model and clips up to "
+                        "20 s; default)")
     a.add_argument("--encoder-window", type=float, default=None, metavar="S",
                    help="padded window of the audio encoder in seconds (default: its own, 30 s for Whisper); "
                         "shorter is faster on short clips and changes the output slightly")
@@ -207,6 +211,7 @@ def run(args: argparse.Namespace) -> int:
             window_s=args.window,
             overlap_s=args.overlap,
             encoder_window_s=args.encoder_window,
+            engine=args.engine,
             progress=progress,
             threads=args.threads,
         )

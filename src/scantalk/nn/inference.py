@@ -1,4 +1,4 @@
-"""The one inference path: a model's operators, the frame-count rule and windowed prediction.
+"""The one (torch) inference path: a model's operators, the frame-count rule and windowed prediction.
 
 Used by the pipeline (``scantalk.animate``), the evaluation runner, the trainer's validation
 and :meth:`ScanTalk.predict`, so that every caller computes the same operators (the model
@@ -15,12 +15,19 @@ from typing import Any
 import numpy as np
 import torch
 
-from scantalk.constants import SAMPLE_RATE
 from scantalk.errors import ConfigError
 from scantalk.frames import num_frames
-from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 from scantalk.nn.diffusion_net import TorchOperators
+from scantalk.nn.windows import (
+    POSITIONS_PER_S,
+    blend_weights,
+    merge_threshold,
+    model_operators,
+    window_frames,
+    window_plan,
+    window_samples,
+)
 
 __all__ = [
     "blend_weights",
@@ -34,74 +41,6 @@ __all__ = [
     "predict_displacements",
     "window_plan",
 ]
-
-
-def model_operators(model: Any, vertices: np.ndarray, faces: np.ndarray | None) -> SurfaceOperators:
-    """The surface operators a model was trained with, for a (V, 3) mesh in the model frame (metres).
-
-    Uses the model config's ``k_eig``, ``operator_method`` and ``eps_mode`` through the operator cache.
-    """
-    cfg = model.config
-    return get_operators(vertices, faces, k_eig=cfg.k_eig, method=cfg.operator_method, eps_mode=cfg.eps_mode)
-
-
-def window_frames(fps: float, window_s: float, overlap_s: float) -> tuple[int, int]:
-    """(window, overlap) in frames for windows of ``window_s`` seconds sharing ``overlap_s`` seconds:
-    the window at least 8 frames, the overlap at most half of it."""
-    win = max(int(round(window_s * fps)), 8)
-    return win, min(max(int(round(overlap_s * fps)), 0), win // 2)
-
-
-def merge_threshold(win: int, ovl: int) -> int:
-    """A last window shorter than this (frames) is merged into the previous one (too short for the encoder)."""
-    return max(ovl + 4, win // 4)
-
-
-def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float) -> list[tuple[int, int]]:
-    """Frame ranges [a, b) of overlapping windows (``window_s`` long, ``overlap_s`` shared, in seconds)
-    that cover [0, total_frames).
-
-    Window k starts at ``k * (win - ovl)``; a stream can therefore compute window k as soon as it
-    knows the audio lasts at least ``(k + 1) * (win - ovl) + merge_threshold(win, ovl)`` frames
-    (then window k is neither the last one nor merged with it): see :mod:`scantalk.stream`.
-    """
-    win, ovl = window_frames(fps, window_s, overlap_s)
-    if total_frames <= win:
-        return [(0, total_frames)]
-    plan = []
-    a = 0
-    while True:
-        b = min(a + win, total_frames)
-        plan.append((a, b))
-        if b == total_frames:
-            break
-        a = b - ovl
-    # Avoid a last window too short for the audio encoder: merge it into the previous one.
-    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < merge_threshold(win, ovl):
-        plan[-2] = (plan[-2][0], total_frames)
-        plan.pop()
-    return plan
-
-
-def blend_weights(n: int, ramp_in: int, ramp_out: int) -> np.ndarray:
-    """(n,) float32 per-frame weights: linear ramps over the overlaps so that neighbouring windows sum to 1."""
-    w = np.ones(n, dtype=np.float32)
-    if ramp_in > 0:
-        w[:ramp_in] = (np.arange(ramp_in, dtype=np.float32) + 1.0) / (ramp_in + 1.0)
-    if ramp_out > 0:
-        w[n - ramp_out :] = np.minimum(
-            w[n - ramp_out :], 1.0 - (np.arange(ramp_out, dtype=np.float32) + 1.0) / (ramp_out + 1.0)
-        )
-    return w
-
-
-def window_samples(a: int, b: int, fps: float, num_samples: int) -> tuple[int, int]:
-    """The sample range [s0, s1) at 16 kHz of frames [a, b) (clipped to the audio's ``num_samples``)."""
-    return int(round(a / fps * SAMPLE_RATE)), min(int(round(b / fps * SAMPLE_RATE)), int(num_samples))
-
-
-#: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
-_POSITIONS_PER_S = 50
 
 
 @contextmanager
@@ -122,7 +61,7 @@ def encoder_window(model: Any, seconds: float | None) -> Iterator[None]:
         raise ConfigError(f"the encoder window must be a positive number of seconds, got {seconds}")
     full = int(enc.config.max_source_positions)
     old = enc.inference_positions
-    enc.inference_positions = min(full, max(1, int(round(seconds * _POSITIONS_PER_S))))
+    enc.inference_positions = min(full, max(1, int(round(seconds * POSITIONS_PER_S))))
     try:
         yield
     finally:

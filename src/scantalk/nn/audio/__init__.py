@@ -40,26 +40,6 @@ from __future__ import annotations
 from typing import Any
 
 from scantalk.constants import MIN_SAMPLES, SAMPLE_RATE
-from scantalk.nn.audio.base import AudioEncoder
-from scantalk.nn.audio.build import build_audio_encoder, extract_features
-from scantalk.nn.audio.config import (
-    DEFAULT_PRETRAINED,
-    FREEZE_MODES,
-    KINDS,
-    WHISPER_OFFLINE_NAMES,
-    AudioEncoderConfig,
-)
-from scantalk.nn.audio.frames import (
-    HUBERT_CONV_KERNELS,
-    HUBERT_CONV_STRIDES,
-    NORM_EPS,
-    cnn_output_length,
-    interpolate_frames,
-    normalize_waveform,
-    whisper_output_length,
-)
-from scantalk.nn.audio.mel import MelConvEncoder, log_mel_spectrogram, mel_filter_bank
-from scantalk.nn.audio.whisper import WhisperScanTalkEncoder
 
 __all__ = [
     "DEFAULT_PRETRAINED",
@@ -88,13 +68,29 @@ __all__ = [
     "whisper_output_length",
 ]
 
-_SSL_CLASSES = ("HubertScanTalkEncoder", "Wav2Vec2ScanTalkEncoder", "WavLMScanTalkEncoder")
+#: where each public name lives; imported on first use (PEP 562), so that importing a torch-free
+#: module of this package (e.g. :mod:`~scantalk.nn.audio.whisper_ct2`'s cache lookup) does not
+#: import torch, and transformers' model code (seconds) loads only for the SSL classes
+_LAZY = {
+    **dict.fromkeys(("HubertScanTalkEncoder", "Wav2Vec2ScanTalkEncoder", "WavLMScanTalkEncoder"), "ssl"),
+    "AudioEncoder": "base",
+    **dict.fromkeys(("build_audio_encoder", "extract_features"), "build"),
+    **dict.fromkeys(("DEFAULT_PRETRAINED", "FREEZE_MODES", "KINDS", "WHISPER_OFFLINE_NAMES", "AudioEncoderConfig"),
+                    "config"),
+    **dict.fromkeys(("HUBERT_CONV_KERNELS", "HUBERT_CONV_STRIDES", "NORM_EPS", "cnn_output_length",
+                     "interpolate_frames", "normalize_waveform", "whisper_output_length"), "frames"),
+    **dict.fromkeys(("MelConvEncoder", "log_mel_spectrogram", "mel_filter_bank"), "mel"),
+    "WhisperScanTalkEncoder": "whisper",
+}
 
 
 def __getattr__(name: str) -> Any:
-    """The transformers-based SSL encoder classes, imported on first use (transformers is slow to import)."""
-    if name in _SSL_CLASSES:
-        from scantalk.nn.audio import ssl
+    """The public names, imported from their module on first use."""
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
 
-        return getattr(ssl, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    value = getattr(importlib.import_module(f"{__name__}.{module}"), name)
+    globals()[name] = value
+    return value

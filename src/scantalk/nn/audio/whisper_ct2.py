@@ -29,18 +29,21 @@ import os
 import struct
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from scantalk.atomic import atomic_path
 from scantalk.errors import CheckpointError
+
+if TYPE_CHECKING:  # torch is imported where tensors are made: the cache lookup runs without it
+    import torch
 
 __all__ = [
     "PINNED_PACKAGE",
     "PINNED_SHA256",
     "CT2Model",
+    "cached_encoder_arrays",
     "ct2_to_whisper_encoder_state_dict",
     "default_whisper_model_dir",
     "file_sha256",
@@ -291,6 +294,8 @@ def ct2_to_whisper_encoder_state_dict(model: CT2Model) -> dict[str, torch.Tensor
         }
         for a, b in pairs.items():
             sd[f"{dst}.{b}"] = _dequantized(model, f"{src}/{a}")
+    import torch
+
     return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in sd.items()}
 
 
@@ -357,6 +362,40 @@ def _read_cache(cached: Path, source_size: int) -> tuple[dict[str, Any], dict[st
         return json.loads(meta["whisper_config"]), load_file(str(cached))
     except Exception as exc:  # corrupt cache: convert again
         log.warning("ignoring unreadable Whisper cache %s (%s); converting again", cached, exc)
+        return None
+
+
+def _pinned_cache_file(cache_dir: str | os.PathLike[str] | None = None) -> tuple[Path, int]:
+    """(cache file, size of model.bin) of the pinned tiny.en conversion."""
+    model_file = default_whisper_model_dir() / "model.bin"
+    root = Path(cache_dir) if cache_dir is not None else scantalk_cache_dir()
+    return root / "whisper" / f"tiny.en-{PINNED_SHA256[:16]}-v{CONVERSION_VERSION}.safetensors", model_file.stat().st_size
+
+
+def cached_encoder_arrays(cache_dir: str | os.PathLike[str] | None = None
+                          ) -> tuple[dict[str, Any], dict[str, np.ndarray]] | None:
+    """The pinned tiny.en conversion as numpy arrays, from the cache only (no torch import).
+
+    Returns None when the cache holds no valid entry yet (then :func:`load_whisper_encoder_weights`
+    converts ``model.bin`` once) or the pinned package is not installed.
+    """
+    try:
+        cached, size = _pinned_cache_file(cache_dir)
+    except (CheckpointError, OSError):
+        return None
+    if not cached.is_file():
+        return None
+    try:
+        from safetensors import safe_open
+
+        with safe_open(str(cached), framework="numpy") as f:
+            meta = f.metadata() or {}
+            if int(meta.get("source_size", -1)) != size:
+                return None
+            arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no iterator
+        return json.loads(meta["whisper_config"]), arrays
+    except Exception as exc:  # noqa: BLE001 - a bad entry is converted again by the torch path
+        log.warning("ignoring unreadable Whisper cache %s (%s)", cached, exc)
         return None
 
 

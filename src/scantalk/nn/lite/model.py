@@ -1,0 +1,221 @@
+"""The numpy engine's ScanTalk: a checkpoint directory run without importing torch.
+
+:func:`load_lite_model` reads ``config.json`` and ``model.safetensors`` (safetensors' numpy loader)
+and the Whisper tiny.en weights from the conversion cache (:func:`~scantalk.nn.audio.whisper_ct2.
+cached_encoder_arrays`); it returns None for what this engine does not run (another audio encoder,
+another temporal module, dropout, a Whisper conversion not cached yet): the caller then takes the
+torch path, which converts the weights once and fills the cache.
+
+:func:`predict_displacements` is :func:`scantalk.nn.inference.predict_displacements` (same windows,
+cross-fades and frame count) on this engine.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from scantalk.errors import AudioError, CheckpointError, ConfigError
+from scantalk.frames import num_frames
+from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames
+from scantalk.nn.lite.diffusion_net import LiteDiffusionNet, LiteOperators
+from scantalk.nn.windows import POSITIONS_PER_S, blend_weights, window_plan, window_samples
+
+__all__ = ["LiteConfig", "LiteScanTalk", "load_lite_model", "predict_displacements"]
+
+_CONFIG, _WEIGHTS = "config.json", "model.safetensors"
+
+
+@dataclass(frozen=True)
+class LiteConfig:
+    """What the engine needs from a checkpoint's ``model`` config (names as :class:`ScanTalkConfig`)."""
+
+    latent: int
+    n_block: int
+    k_eig: int
+    operator_method: str
+    eps_mode: str
+    fps: float
+    temporal_layers: int
+    decoder_frame_chunk: int
+
+
+class LiteScanTalk:
+    """ScanTalk's four stages in numpy (mesh encoder, Whisper + embedding + BiLSTM, decoder).
+
+    Build it with :func:`load_lite_model`; the methods mirror :class:`scantalk.nn.scantalk.ScanTalk`.
+    """
+
+    engine = "numpy"
+
+    def __init__(self, config: LiteConfig, weights: dict[str, np.ndarray], whisper: LiteWhisperEncoder) -> None:
+        self.config = config
+        self.encoder = LiteDiffusionNet(weights, "encoder.", config.n_block)
+        self.decoder = LiteDiffusionNet(weights, "decoder.", config.n_block)
+        try:
+            self.embed_w = np.ascontiguousarray(weights["audio_embedding.weight"].T, dtype=np.float32)
+            self.embed_b = np.asarray(weights["audio_embedding.bias"], dtype=np.float32)
+        except KeyError as exc:
+            raise CheckpointError(f"the checkpoint has no {exc.args[0]}") from None
+        self.lstm = LiteBiLSTM(weights, "lstm.", config.temporal_layers)
+        self.audio_encoder = whisper
+
+    def prepare_operators(self, ops: Any) -> LiteOperators:
+        """:class:`LiteOperators` of a ``SurfaceOperators`` (the model's ``k_eig`` pairs)."""
+        if isinstance(ops, LiteOperators):
+            return ops
+        return LiteOperators.from_surface(ops, self.config.k_eig)
+
+    def encode_mesh(self, template: np.ndarray, ops: LiteOperators) -> np.ndarray:
+        """(V, 3) neutral mesh in metres -> (V, latent) geometry descriptor."""
+        return self.encoder.forward(np.asarray(template, dtype=np.float32), ops)
+
+    def encode_audio(self, waveform: np.ndarray, frames: int, workers: int = 1) -> np.ndarray:
+        """(N,) float32 speech at 16 kHz -> (T, latent) audio latent for T = ``frames``."""
+        feats = interpolate_frames(self.audio_encoder.frame_features(waveform, workers), int(frames))
+        return self.lstm(feats @ self.embed_w + self.embed_b)
+
+    def decode(self, geometry: np.ndarray, latent: np.ndarray, ops: LiteOperators, workers: int = 1) -> np.ndarray:
+        """geometry (V, h) and latent (T, h) -> (T, V, 3) displacements (metres)."""
+        return self.decoder.forward_broadcast(geometry, latent, ops, frame_chunk=self.config.decoder_frame_chunk,
+                                              workers=workers)
+
+
+_WHISPER_DIMS = ("d_model", "encoder_layers", "encoder_attention_heads", "num_mel_bins", "max_source_positions")
+_AUDIO_PREFIX = "audio_encoder."
+
+
+def _whisper_source(doc: dict[str, Any]) -> str | None:
+    """``"cache"`` (the pinned tiny.en, weights from the conversion cache), ``"included"`` (a Whisper
+    encoder stored in the checkpoint with its full dims) or None (not a Whisper this engine runs)."""
+    audio = doc.get("model", {}).get("audio", {})
+    if audio.get("kind") != "whisper":
+        return None
+    mode = doc.get("audio_weights", "included")
+    if mode == "pretrained":
+        return "cache" if audio.get("pretrained") == "tiny.en" and not audio.get("hf_config") else None
+    if mode == "included" and all(k in (audio.get("hf_config") or {}) for k in _WHISPER_DIMS):
+        return "included"
+    return None
+
+
+def _supported(doc: dict[str, Any], directory: Path) -> LiteConfig | None:
+    m = doc.get("model", {})
+    if _whisper_source(doc) is None or m.get("temporal") != "lstm" or m.get("dropout"):
+        return None
+    if m.get("in_channels", 3) != 3 or m.get("out_channels", 3) != 3:
+        return None
+    try:
+        return LiteConfig(latent=int(m["latent"]), n_block=int(m["n_block"]), k_eig=int(m["k_eig"]),
+                          operator_method=str(m.get("operator_method", "auto")), eps_mode=str(m.get("eps_mode", "reference")),
+                          fps=float(m.get("fps", 30.0)), temporal_layers=int(m.get("temporal_layers", 3)),
+                          decoder_frame_chunk=int(m.get("decoder_frame_chunk", 16)))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"{directory / _CONFIG}: invalid model config ({exc})") from None
+
+
+def load_lite_model(directory: str | Path, *, cache_dir: str | Path | None = None) -> LiteScanTalk | None:
+    """The numpy engine for a checkpoint directory, or None where it does not apply (see the module docstring).
+
+    Raises:
+        CheckpointError: the directory is a checkpoint this engine supports but its files are broken.
+    """
+    from scantalk.nn.audio.whisper_ct2 import cached_encoder_arrays
+
+    d = Path(directory)
+    try:
+        doc = json.loads((d / _CONFIG).read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return None  # the torch loader gives the precise error
+    if not isinstance(doc, dict) or doc.get("format") != "scantalk-checkpoint":
+        return None
+    config = _supported(doc, d)
+    if config is None:
+        return None
+    if _whisper_source(doc) == "cache":
+        whisper = cached_encoder_arrays(cache_dir)
+        if whisper is None:
+            return None
+    from safetensors.numpy import load_file
+
+    try:
+        weights = load_file(str(d / _WEIGHTS))
+    except Exception as exc:  # noqa: BLE001 - any unreadable file
+        raise CheckpointError(f"{d / _WEIGHTS}: cannot read the weights ({exc})") from exc
+    if _whisper_source(doc) == "included":
+        n = len(_AUDIO_PREFIX)
+        whisper = (doc["model"]["audio"]["hf_config"], {k[n:]: v for k, v in weights.items() if k.startswith(_AUDIO_PREFIX)})
+    return LiteScanTalk(config, weights, LiteWhisperEncoder(*whisper))
+
+
+def predict_displacements(
+    model: LiteScanTalk,
+    template: np.ndarray,
+    operators: Any,
+    waveform: np.ndarray,
+    fps: float,
+    *,
+    window_s: float = 20.0,
+    overlap_s: float = 1.0,
+    encoder_window_s: float | None = None,
+    workers: int = 1,
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, dict[str, float]]:
+    """Model-frame displacements (T, V, 3) float32 and timings, as the torch path computes them.
+
+    Args:
+        model: the engine; template: (V, 3) neutral mesh in the model frame (metres);
+        operators: its ``SurfaceOperators`` (or :class:`LiteOperators`); waveform: (N,) float32 at 16 kHz;
+        fps: frame rate; window_s, overlap_s, encoder_window_s, progress: as the torch path;
+        workers: frame workers of the decoder.
+    """
+    wave = np.asarray(waveform, dtype=np.float32)
+    if wave.ndim != 1 or wave.shape[0] < 400:
+        raise AudioError(f"the waveform must be (N,) with N >= 400 samples at 16 kHz, got shape {wave.shape}")
+    if not np.isfinite(wave).all():
+        raise AudioError("the waveform contains NaN or infinite samples")
+    timings: dict[str, float] = {}
+    total = num_frames(wave.shape[0], fps)
+    t0 = time.perf_counter()
+    ops = model.prepare_operators(operators)
+    timings["operators_s"] = time.perf_counter() - t0
+    t1 = time.perf_counter()
+    geometry = model.encode_mesh(template, ops)
+    timings["mesh_encoder_s"] = time.perf_counter() - t1
+    plan = window_plan(total, fps, window_s, overlap_s)
+    out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
+    weight = np.zeros(total, dtype=np.float32)
+    enc = model.audio_encoder
+    old = enc.inference_positions
+    if encoder_window_s is not None:
+        if not (np.isfinite(encoder_window_s) and encoder_window_s > 0):
+            raise ConfigError(f"the encoder window must be a positive number of seconds, got {encoder_window_s}")
+        enc.inference_positions = min(enc.max_positions, max(1, int(round(encoder_window_s * POSITIONS_PER_S))))
+    audio_s = decode_s = 0.0
+    try:
+        for i, (a, b) in enumerate(plan):
+            s0, s1 = window_samples(a, b, fps, wave.shape[0])
+            ta = time.perf_counter()
+            latent = model.encode_audio(wave[s0:s1], b - a, workers=workers)
+            tb = time.perf_counter()
+            disp = model.decode(geometry, latent, ops, workers=workers)
+            audio_s += tb - ta
+            decode_s += time.perf_counter() - tb
+            ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
+            ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
+            w = blend_weights(b - a, ramp_in, ramp_out)
+            out[a:b] += disp * w[:, None, None]
+            weight[a:b] += w
+            if progress is not None:
+                progress(i + 1, len(plan))
+    finally:
+        enc.inference_positions = old
+    out /= weight[:, None, None]
+    timings.update(audio_encoder_s=audio_s, decoder_s=decode_s, windows=float(len(plan)))
+    return out, timings
