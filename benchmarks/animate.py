@@ -7,7 +7,9 @@ writing); CPU time and peak RSS come from ``os.wait4``. Cases (the default model
 * ``import scantalk`` and ``scantalk --help``;
 * the README's first command (``scantalk head`` + ``scantalk animate --text ... -o talk.mp4``) with
   a COLD cache (a fresh ``SCANTALK_CACHE_DIR``: Whisper conversion and operators included);
-* ``scantalk animate FLAME_sample.ply 5s.wav -o out.npz`` cold and warm, and 60 s of speech warm;
+* ``scantalk animate FLAME_sample.ply 5s.wav -o out.npz`` cold and warm, and 60 s of speech warm,
+  each warm case also with the other engine (``--engine torch`` for 5 s, ``--engine numpy`` for 60 s:
+  the evidence for ``engine="auto"``'s rule);
 * a folder of 20 clips of 2-3.9 s (``--batch``), one process;
 * ``scantalk stream`` of 60 s of speech read in real time (latency audio in -> frame out);
 * threads: the warm 5 s case with ``--threads 1`` and ``--threads 2``, alone and beside a
@@ -108,6 +110,7 @@ def repeat(name: str, cmds: list[list[str]], env: dict[str, str], cwd: Path, n: 
         doc = json.loads(med["stdout"])
         row["threads"] = doc.get("runtime", {}).get("threads")
         row["frame_workers"] = doc.get("runtime", {}).get("frame_workers", doc.get("frame_workers"))
+        row["engine"] = doc.get("runtime", {}).get("engine")
         row["report"] = {k: doc[k] for k in ("timings", "latency_s", "frames", "windows", "audio_s", "wall_s",
                                               "setup_s", "compute_s", "threads", "frame_workers",
                                               "encoder_window_s") if k in doc}
@@ -197,10 +200,16 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
         timed_rusage(anim5, env, work)  # fills the warm cache (Whisper conversion and FLAME's operators)
         if want("animate_5s_warm"):
             rows.append(repeat("animate_5s_warm", [anim5], env, work, n, audio_s=5.0))
+        if want("animate_5s_warm_torch"):  # the other engine on the same job (the engine="auto" rule's evidence)
+            rows.append(repeat("animate_5s_warm_torch", [anim5 + ["--engine", "torch"]], env, work, n, audio_s=5.0))
         if want("animate_60s_warm"):
             cmd = [*SCANTALK, "animate", str(FLAME), str(work / "60s.wav"), "-o", str(work / "out60.npz"),
                    "--overwrite", "--json"]
             rows.append(repeat("animate_60s_warm", [cmd], env, work, n, audio_s=60.0))
+        if want("animate_60s_warm_numpy"):
+            cmd = [*SCANTALK, "animate", str(FLAME), str(work / "60s.wav"), "-o", str(work / "out60_np.npz"),
+                   "--overwrite", "--json", "--engine", "numpy"]
+            rows.append(repeat("animate_60s_warm_numpy", [cmd], env, work, n, audio_s=60.0))
         if want("batch_20"):
             out = work / "batch_out"
             out.mkdir()
@@ -257,7 +266,9 @@ LABELS = {
     "readme_cold": "README first command (head + animate --text -> mp4), cold cache",
     "animate_5s_cold": "`animate FLAME_sample.ply 5s.wav -o out.npz`, cold cache",
     "animate_5s_warm": "`animate FLAME_sample.ply 5s.wav -o out.npz`, warm",
+    "animate_5s_warm_torch": "`animate FLAME_sample.ply 5s.wav -o out.npz --engine torch`, warm",
     "animate_60s_warm": "`animate FLAME_sample.ply 60s.wav -o out.npz`, warm",
+    "animate_60s_warm_numpy": "`animate FLAME_sample.ply 60s.wav -o out.npz --engine numpy`, warm",
     "batch_20": "`animate FLAME_sample.ply --batch clips/` (20 clips), warm",
     "stream_60s": "`stream FLAME_sample.ply 60s.wav` (real-time input), warm",
     "threads_1": "5 s warm, `--threads 1`",
@@ -290,8 +301,9 @@ def markdown(doc: dict[str, Any]) -> str:
         "column is what the machine carried (1-minute average before -> after the case). Whole processes, "
         "spawn to exit; median of the runs listed.",
         "",
-        "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | threads / frame workers | load | target |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | engine | threads / frame workers "
+        "| load | target |",
+        "|---|---:|---:|---:|---:|---:|---|---:|---:|---|",
     ]
     for r in rows:
         target = "" if "target" not in r else f"{r['target']}: {'met' if r['met'] else 'missed'}"
@@ -300,7 +312,7 @@ def markdown(doc: dict[str, Any]) -> str:
         again = f" (re-run {r['measured']})" if r.get("measured", doc["date"]) != doc["date"] else ""
         out.append(
             f"| {LABELS.get(r['case'], r['case'])}{again} | {r['runs']} | {r['wall_s']:.2f} ({each}) | {rtf} | "
-            f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {_threads(r)} | "
+            f"{r['cpu_s']:.2f} | {r['peak_rss_mb']:.0f} MB | {r.get('engine') or '-'} | {_threads(r)} | "
             f"{r['load_before']:.1f} -> {r['load_after']:.1f} | {target} |"
         )
     stream = next((r for r in rows if r["case"] == "stream_60s"), None)
