@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from scantalk.constants import MIN_SAMPLES
 from scantalk.errors import AudioError, CheckpointError, ConfigError
 from scantalk.frames import num_frames
 from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames
@@ -176,8 +177,8 @@ def predict_displacements(
         workers: frame workers of the decoder.
     """
     wave = np.asarray(waveform, dtype=np.float32)
-    if wave.ndim != 1 or wave.shape[0] < 400:
-        raise AudioError(f"the waveform must be (N,) with N >= 400 samples at 16 kHz, got shape {wave.shape}")
+    if wave.ndim != 1 or wave.shape[0] < MIN_SAMPLES:
+        raise AudioError(f"the waveform must be (N,) with N >= {MIN_SAMPLES} samples at 16 kHz, got shape {wave.shape}")
     if not np.isfinite(wave).all():
         raise AudioError("the waveform contains NaN or infinite samples")
     timings: dict[str, float] = {}
