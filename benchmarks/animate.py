@@ -9,7 +9,7 @@ writing); CPU time and peak RSS come from ``os.wait4``. Cases (the default model
   a COLD cache (a fresh ``SCANTALK_CACHE_DIR``: Whisper conversion and operators included);
 * ``scantalk animate FLAME_sample.ply 5s.wav -o out.npz`` cold and warm, and 60 s of speech warm,
   each warm case also with the other engine (``--engine torch`` for 5 s, ``--engine numpy`` for 60 s:
-  the evidence for ``engine="auto"``'s rule);
+  two points of the line that ``engine="auto"``'s vertex-frame rule is drawn from);
 * a folder of 20 clips of 2-3.9 s (``--batch``), one process;
 * ``scantalk stream`` of 60 s of speech read in real time (latency audio in -> frame out);
 * threads: the warm 5 s case with ``--threads 1`` and ``--threads 2``, alone and beside a

@@ -1,16 +1,18 @@
-"""Calibrate the time/memory model behind the ``--max-vertices`` refusal (``scantalk.cost``).
+"""Calibrate the time/memory model behind the ``--max-vertices`` refusal (``scantalk.cost``), then check it.
 
-Runs ``scantalk.animate`` (default model, 1 thread, cold operator cache) in a fresh process per
-case, and records per stage the CPU seconds (the stage's wall time x the process's CPU/wall ratio,
-so that a loaded machine does not inflate them) and the peak RSS. Fits
+Calibration: runs ``scantalk.animate`` (default model, torch engine, 1 thread, cold operator cache)
+in a fresh process per case, and records per stage the CPU seconds (the stage's wall time x the
+process's CPU/wall ratio, so that a loaded machine does not inflate them) and the peak RSS. Fits
 
     cpu_s  = fixed + per_vertex * V + per_vertex_frame * V * T + per_window * windows
     rss_mb = base + per_vertex_mb * V + per_vertex_frame_mb * V * T
 
-and writes the constants, with the measurements they came from, to
-``src/scantalk/assets/cost_model.json``; then prints each case's estimate beside its measurement.
+Check: runs every case again as a user does (automatic threads and engine, cold operator cache)
+and compares the wall time and peak memory with the estimate made for that run's thread plan and
+load (target: within 1.5x). Both go, with the measurements, to ``src/scantalk/assets/cost_model.json``.
 
     python benchmarks/calibrate_cost.py [--cases FLAME_sample:5,FLAME_sample:30,head_scan_47k:5]
+    python benchmarks/calibrate_cost.py --report [--update-readme]   # the README line from the JSON
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ OUT = ROOT / "src/scantalk/assets/cost_model.json"
 CHILD = r"""
 import json, os, resource, sys, time
 import numpy as np
-mesh, seconds, speech = sys.argv[1], float(sys.argv[2]), sys.argv[3]
+mesh, seconds, speech, threads, engine = sys.argv[1], float(sys.argv[2]), sys.argv[3], int(sys.argv[4]), sys.argv[5]
 from scantalk.pipeline import animate
 from scantalk.data.audio import load_audio
 w = load_audio(speech)
@@ -47,23 +49,28 @@ while w.shape[0] < seconds * 16000:
 w = w[: int(seconds * 16000)]
 base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 c0, t0 = time.process_time(), time.perf_counter()
-anim = animate(mesh, (w, 16000), threads=1)
+from scantalk.cost import estimate_cost
+from scantalk.runtime import decide_threads
+plan = decide_threads(threads or None)
+anim = animate(mesh, (w, 16000), threads=plan, engine=engine)
 cpu, wall = time.process_time() - c0, time.perf_counter() - t0
 print(json.dumps({"cpu_s": cpu, "wall_s": wall, "timings": anim.report["timings"],
                   "vertices": int(anim.vertices.shape[1]), "frames": int(anim.num_frames),
                   "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
-                  "rss_before_mb": base_rss, "load": os.getloadavg()[0]}))
+                  "rss_before_mb": base_rss, "load": os.getloadavg()[0], "start_load": plan.load,
+                  "threads": plan.threads, "frame_workers": plan.frame_workers,
+                  "engine": anim.report["runtime"]["engine"]}))
 """
 
 
-def run_case(mesh: str, seconds: float) -> dict:
+def run_case(mesh: str, seconds: float, threads: int = 1, engine: str = "torch") -> dict:
     with tempfile.TemporaryDirectory() as cache:
         env = {**os.environ, "SCANTALK_CACHE_DIR": cache, "PYTHONPATH": str(ROOT / "src")}
         whisper = Path(os.environ.get("SCANTALK_WHISPER_CACHE", Path.home() / ".cache/scantalk/whisper"))
         if whisper.is_dir():  # the Whisper conversion is not what is calibrated: reuse it
             (Path(cache) / "whisper").symlink_to(whisper)
-        proc = subprocess.run([sys.executable, "-c", CHILD, str(SHARED / MESHES[mesh]), str(seconds), str(SHARED / SPEECH)],
-                              env=env, capture_output=True, text=True)
+        proc = subprocess.run([sys.executable, "-c", CHILD, str(SHARED / MESHES[mesh]), str(seconds), str(SHARED / SPEECH),
+                               str(threads), engine], env=env, capture_output=True, text=True)
     if proc.returncode != 0:
         raise RuntimeError(proc.stderr[-3000:])
     r = json.loads(proc.stdout.strip().splitlines()[-1])
@@ -102,35 +109,74 @@ def fit(rows: list[dict]) -> dict:
     }
 
 
+MARK_START, MARK_END = "<!-- cost-check:start -->", "<!-- cost-check:end -->"
+
+
+def report(doc: dict) -> str:
+    """The README sentence of the stored check."""
+    checks = doc.get("checks", [])
+    if not checks:
+        return "The cost model has not been checked yet (`python benchmarks/calibrate_cost.py`)."
+    wall = [c["wall_ratio"] for c in checks]
+    mem = [c["memory_ratio"] for c in checks]
+    ok = all(1 / 1.5 <= r <= 1.5 for r in wall + mem)
+    cases = ", ".join(f"{c['mesh']} ({c['vertices']} v, {c['frames']} frames, {c['engine']})" for c in checks)
+    return (f"Checked {doc['checked']} on {cases}, as a user runs them (automatic threads and engine, cold operator "
+            f"cache): estimated / measured wall time {min(wall):.2f}-{max(wall):.2f}, peak memory "
+            f"{min(mem):.2f}-{max(mem):.2f} (target: within 1.5x either way: {'met' if ok else 'missed'}).")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--cases", default="FLAME_sample:5,FLAME_sample:30,thanos:5,head_scan_47k:5")
     ap.add_argument("--check-only", action="store_true", help="measure and compare with the stored model, do not refit")
+    ap.add_argument("--report", action="store_true", help="print the README line of the stored check and exit")
+    ap.add_argument("--update-readme", action="store_true", help="with --report: write it into README.md")
     args = ap.parse_args()
-    rows = []
-    for case in args.cases.split(","):
-        mesh, sec = case.split(":")
-        print(f"[{mesh} {sec} s] ...", file=sys.stderr, flush=True)
-        rows.append(run_case(mesh, float(sec)))
-        print(json.dumps({k: rows[-1][k] for k in ("mesh", "vertices", "frames", "cpu_s", "wall_s", "peak_rss_mb",
-                                                     "load")}), file=sys.stderr, flush=True)
-    if not args.check_only:
-        consts = fit(rows)
-        doc = {"constants": consts, "measured": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
-               "how": "benchmarks/calibrate_cost.py: scantalk.animate, default model, 1 thread, cold operator cache, "
-                      "one fresh process per case; stage CPU = stage wall x process CPU/wall",
+    if args.report:
+        line = report(json.loads(OUT.read_text()))
+        print(line)
+        if args.update_readme:
+            readme = ROOT / "README.md"
+            text = readme.read_text()
+            a, b = text.index(MARK_START) + len(MARK_START), text.index(MARK_END)
+            readme.write_text(text[:a] + "\n" + line + "\n" + text[b:])
+        return 0
+    cases = [(m, float(sec)) for m, sec in (c.split(":") for c in args.cases.split(","))]
+    doc = json.loads(OUT.read_text()) if args.check_only else None
+    if doc is None:
+        rows = []
+        for mesh, sec in cases:
+            print(f"[calibrate {mesh} {sec:g} s] ...", file=sys.stderr, flush=True)
+            rows.append(run_case(mesh, sec))
+        doc = {"constants": fit(rows), "measured": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
+               "how": "benchmarks/calibrate_cost.py: scantalk.animate, default model, torch engine, 1 thread, cold "
+                      "operator cache, one fresh process per case; stage CPU = stage wall x process CPU/wall",
                "cases": [{k: r[k] for k in ("mesh", "vertices", "frames", "cpu_s", "wall_s", "peak_rss_mb", "load")}
                          for r in rows]}
         OUT.write_text(json.dumps(doc, indent=2) + "\n")
     sys.path.insert(0, str(ROOT / "src"))
-    from scantalk.cost import estimate_cost
+    import scantalk.cost as cost
 
-    for r in rows:
-        est = estimate_cost(r["vertices"], r["frames"], threads=1, load=r["load"], cores=2)
-        print(f"{r['mesh']:18s} V={r['vertices']:6d} T={r['frames']:5d}: wall {r['wall_s']:6.1f} s, estimate "
-              f"{est['seconds']:6.1f} s ({est['seconds'] / r['wall_s']:.2f}x); CPU {r['cpu_s']:6.1f} s, estimate "
-              f"{est['cpu_seconds']:6.1f} s ({est['cpu_seconds'] / r['cpu_s']:.2f}x); RSS {r['peak_rss_mb']:6.0f} MB, "
-              f"estimate {est['memory_mb']:6.0f} MB ({est['memory_mb'] / r['peak_rss_mb']:.2f}x); load {r['load']:.1f}")
+    cost.cost_constants.cache_clear()
+    checks = []
+    for mesh, sec in cases:
+        print(f"[check {mesh} {sec:g} s] ...", file=sys.stderr, flush=True)
+        r = run_case(mesh, sec, threads=0, engine="auto")
+        est = cost.estimate_cost(r["vertices"], r["frames"], load=r["start_load"], cores=len(os.sched_getaffinity(0)))
+        checks.append({"mesh": mesh, "vertices": r["vertices"], "frames": r["frames"], "engine": r["engine"],
+                       "threads": r["threads"], "frame_workers": r["frame_workers"], "load": r["start_load"],
+                       "wall_s": r["wall_s"], "estimate_s": est["seconds"], "wall_ratio": est["seconds"] / r["wall_s"],
+                       "peak_rss_mb": r["peak_rss_mb"], "estimate_mb": est["memory_mb"],
+                       "memory_ratio": est["memory_mb"] / r["peak_rss_mb"]})
+        c = checks[-1]
+        print(f"{mesh:18s} V={c['vertices']:6d} T={c['frames']:5d} {c['engine']:5s}: wall {c['wall_s']:6.1f} s, "
+              f"estimate {c['estimate_s']:6.1f} s ({c['wall_ratio']:.2f}x); RSS {c['peak_rss_mb']:6.0f} MB, estimate "
+              f"{c['estimate_mb']:6.0f} MB ({c['memory_ratio']:.2f}x); load {c['load']:.1f}", flush=True)
+    doc["checks"] = checks
+    doc["checked"] = _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC")
+    OUT.write_text(json.dumps(doc, indent=2) + "\n")
+    print(report(doc))
     return 0
 
 

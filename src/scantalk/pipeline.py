@@ -28,6 +28,7 @@ from scantalk.cost import estimate_cost
 from scantalk.data.audio import load_audio, load_audio_array
 from scantalk.data.tts import Voice, synthesize
 from scantalk.errors import ConfigError, MeshError
+from scantalk.frames import num_frames
 from scantalk.geometry.align import estimate_alignment
 from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
 from scantalk.geometry.io import read_mesh
@@ -207,19 +208,20 @@ def prepare_face(
     return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report)
 
 
-#: ``engine="auto"`` runs the numpy engine for audio up to this long (seconds): it saves the torch
-#: import (about 2 s) but decodes frames more slowly, so longer audio goes to torch
-#: (``benchmarks/animate.py`` measures both)
-NUMPY_ENGINE_MAX_S = 20.0
+#: ``engine="auto"`` runs the numpy engine for jobs of at most this many vertices x frames: it saves
+#: the torch import (a fixed cost) but decodes every vertex-frame more slowly, so larger jobs go to
+#: torch. The break-even of the two lines measured by ``benchmarks/animate.py`` (the 5 s and 60 s
+#: FLAME jobs on both engines) and the 47k-vertex scan (torch faster) is about 3 million.
+NUMPY_ENGINE_MAX_VERTEX_FRAMES = 3_000_000
 ENGINES = ("auto", "torch", "numpy")
 
 
-def numpy_engine(model: Any, device: str, engine: str, duration_s: float) -> Any:
+def numpy_engine(model: Any, device: str, engine: str, vertex_frames: int) -> Any:
     """The numpy engine (:mod:`scantalk.nn.lite`) for this job, or None for the torch path.
 
     ``engine``: ``"torch"`` never, ``"numpy"`` whenever it can run the model (else a ConfigError),
-    ``"auto"`` on the CPU for a checkpoint directory (None = the embedded default) it can run and
-    audio up to :data:`NUMPY_ENGINE_MAX_S`.
+    ``"auto"`` on the CPU for a checkpoint directory (None = the embedded default) it can run and a
+    job of at most :data:`NUMPY_ENGINE_MAX_VERTEX_FRAMES` (mesh vertices x output frames).
     """
     if engine not in ENGINES:
         raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
@@ -239,7 +241,7 @@ def numpy_engine(model: Any, device: str, engine: str, duration_s: float) -> Any
                 f"it cannot run {model if model is not None else 'this model'} on {device}"
             )
         return lite
-    return lite if duration_s <= NUMPY_ENGINE_MAX_S else None
+    return lite if vertex_frames <= NUMPY_ENGINE_MAX_VERTEX_FRAMES else None
 
 
 def resolve_model(model: Any, device: str = "cpu") -> Any:
@@ -313,13 +315,15 @@ def animate(
         raise ConfigError(f"fps must be a positive number, got {fps}")
     waveform, audio_path = _load_waveform(audio, text, voice)
     duration = waveform.shape[0] / SAMPLE_RATE
-    lite = numpy_engine(model, device, engine, duration)
-    plan = apply_threads(threads, torch_too=lite is None)
+    plan = apply_threads(threads, torch_too=False)  # torch's pools too once the torch engine is chosen
     face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
         mesh, duration_s=duration, fps=fps, scale=scale, units=units, up=up, forward=forward,
         transform=transform, auto_orient=auto_orient, landmarks=landmarks, repair=repair,
         max_vertices=max_vertices,
     )
+    lite = numpy_engine(model, device, engine, face.template.shape[0] * num_frames(waveform.shape[0], fps))
+    if lite is None:
+        plan = apply_threads(plan)
     report = copy.deepcopy(face.report)
     report["runtime"] = plan.to_dict()
     report["audio"] = {"path": audio_path, "text": text, "duration_s": duration}

@@ -46,8 +46,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
     a.add_argument("--engine", choices=["auto", "torch", "numpy"], default="auto",
                    help="inference engine: numpy (no torch import: seconds faster to start; the default model on "
-                        "the CPU), torch (every model, GPUs), auto (numpy for the default model and clips up to "
-                        "20 s; default)")
+                        "the CPU), torch (every model, GPUs), auto (numpy for the default model on jobs of up to "
+                        "3 million vertices x frames, torch beyond; default)")
     a.add_argument("--encoder-window", type=float, default=None, metavar="S",
                    help="padded window of the audio encoder in seconds (default: its own, 30 s for Whisper); "
                         "shorter is faster on short clips and changes the output slightly")

@@ -255,22 +255,23 @@ class LiteDiffusionNet:
             s, e = span
             f = hf[s:e][None]  # (1, b, C)
             b = e - s
-            rows = v * b
-            x = (hv[:, None, :] + f).reshape(rows, c)
-            xd = (pre["xd"][:, None, :] + pre["d"][:, None, :] * f).reshape(rows, c)
-            gx = (pre["gxv"][:, None, :] + pre["gxd"][:, None, :] * f).reshape(rows, c)
-            gy = (pre["gyv"][:, None, :] + pre["gyd"][:, None, :] * f).reshape(rows, c)
-            h1 = (pre["h1v"][:, None, :] + (hf[s:e] @ b0.w1[0])[None]).reshape(rows, -1)
-            out = np.empty((rows, c), dtype=np.float32)
+            h1f = (hf[s:e] @ b0.w1[0])[None]  # (1, b, H)
+            out = np.empty((v, b, c), dtype=np.float32)
             ws = _workspace()
-            step = max(b, ROW_TILE // max(1, b) * b)
-            for r0 in range(0, rows, step):
-                r1 = min(rows, r0 + step)
-                b0.pointwise(x[r0:r1], xd[r0:r1], gx[r0:r1], gy[r0:r1], out[r0:r1], ws, h1[r0:r1])
-            h = out.reshape(v, b, c)
+            tile = max(1, ROW_TILE // b)  # vertices per tile: block 0's inputs exist one tile at a time
+            for v0 in range(0, v, tile):
+                v1 = min(v, v0 + tile)
+                rows = (v1 - v0) * b
+                x = (hv[v0:v1, None, :] + f).reshape(rows, c)
+                xd = (pre["xd"][v0:v1, None, :] + pre["d"][v0:v1, None, :] * f).reshape(rows, c)
+                gx = (pre["gxv"][v0:v1, None, :] + pre["gxd"][v0:v1, None, :] * f).reshape(rows, c)
+                gy = (pre["gyv"][v0:v1, None, :] + pre["gyd"][v0:v1, None, :] * f).reshape(rows, c)
+                h1 = (pre["h1v"][v0:v1, None, :] + h1f).reshape(rows, -1)
+                b0.pointwise(x, xd, gx, gy, out[v0:v1].reshape(rows, c), ws, h1)
+            h = out
             for block in self.blocks[1:]:
                 h = block.forward(h, ops)
-            return (h.reshape(rows, c) @ self.last_w + self.last_b).reshape(v, b, -1).transpose(1, 0, 2)
+            return (h.reshape(v * b, c) @ self.last_w + self.last_b).reshape(v, b, -1).transpose(1, 0, 2)
 
         workers = max(1, min(int(workers), total))
         if workers == 1:
