@@ -181,6 +181,7 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
     warm_cache = work / "cache"
     env["SCANTALK_CACHE_DIR"] = str(warm_cache)
     info = make_audio(work)
+    host_before = host_gflops()
     n, n_long = args.repeats, args.repeats_long
     only = set(args.only.split(",")) if args.only else None
     want = lambda key: only is None or key in only
@@ -247,7 +248,24 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
     return {
         "date": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%d %H:%M UTC"),
         "cores": len(os.sched_getaffinity(0)), "cpu": _cpu_name(), "rows": rows,
+        "host_gflops": {"before": host_before, "after": host_gflops()},
     }
+
+
+def host_gflops(size: int = 1024, repeats: int = 7) -> float:
+    """The host's single-thread float32 GEMM rate now (GFLOP/s, best of ``repeats``): a shared host
+    that is slower during a run makes every row slower, and this says by how much."""
+    import numpy as np
+    from threadpoolctl import threadpool_limits
+
+    a = np.random.default_rng(0).standard_normal((size, size)).astype(np.float32)
+    best = float("inf")
+    with threadpool_limits(limits=1, user_api="blas"):
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            a @ a
+            best = min(best, time.perf_counter() - t0)
+    return 2.0 * size**3 / best / 1e9
 
 
 def _cpu_name() -> str:
@@ -279,6 +297,14 @@ LABELS = {
 }
 
 
+def _host_line(doc: dict[str, Any]) -> str:
+    h = doc.get("host_gflops")
+    if not h:
+        return ""
+    return (f" Host speed (single-thread float32 GEMM): {h['before']:.0f} GFLOP/s at the start, {h['after']:.0f} at "
+            "the end; a shared host runs everything slower when it is slower.")
+
+
 def _encoder_window(row: dict[str, Any]) -> str:
     e = row.get("report", {}).get("encoder_window_s")
     return f", audio-encoder window {e:g} s" if e else ""
@@ -299,7 +325,7 @@ def markdown(doc: dict[str, Any]) -> str:
     out = [
         f"Measured {doc['date']} on {doc['cores']} cores ({doc['cpu']}), shared with other jobs: the load average "
         "column is what the machine carried (1-minute average before -> after the case). Whole processes, "
-        "spawn to exit; median of the runs listed.",
+        "spawn to exit; median of the runs listed." + _host_line(doc),
         "",
         "| command | runs | wall s (each run) | x real time | CPU s | peak RSS | engine | threads / frame workers "
         "| load | target |",
