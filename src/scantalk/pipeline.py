@@ -227,6 +227,8 @@ def numpy_engine(model: Any, device: str, engine: str, vertex_frames: int) -> An
         raise ConfigError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
     if engine == "torch":
         return None
+    if engine == "auto" and vertex_frames > NUMPY_ENGINE_MAX_VERTEX_FRAMES:
+        return None
     path = default_model_path() if model is None else model if isinstance(model, (str, Path)) else None
     lite = None
     if path is not None and Path(path).is_dir() and device == "cpu":
@@ -241,7 +243,7 @@ def numpy_engine(model: Any, device: str, engine: str, vertex_frames: int) -> An
                 f"it cannot run {model if model is not None else 'this model'} on {device}"
             )
         return lite
-    return lite if vertex_frames <= NUMPY_ENGINE_MAX_VERTEX_FRAMES else None
+    return lite
 
 
 def resolve_model(model: Any, device: str = "cpu") -> Any:

@@ -17,7 +17,12 @@ from scantalk.nn import lite
 from scantalk.nn.audio import AudioEncoderConfig
 from scantalk.nn.checkpoint import save_checkpoint
 from scantalk.nn.inference import predict_displacements
-from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames, log_mel
+from scantalk.nn.lite.audio import (
+    LiteBiLSTM,
+    LiteWhisperEncoder,
+    interpolate_frames,
+    log_mel,
+)
 from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 
 WHISPER = {"d_model": 32, "encoder_layers": 2, "encoder_attention_heads": 4, "encoder_ffn_dim": 64,
@@ -77,7 +82,7 @@ def test_the_engine_equals_the_torch_model(whisper_model):
 
 
 def test_stages_match_their_torch_counterparts(whisper_model):
-    model, directory, head, ops = whisper_model
+    model, directory, _, _ = whisper_model
     engine = lite.load_lite_model(directory)
     wave = _speech(1.1, seed=2)
     x = torch.from_numpy(wave)[None]

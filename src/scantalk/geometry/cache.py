@@ -43,7 +43,7 @@ from scantalk.geometry.operators import (
     validate_inputs,
 )
 
-__all__ = ["FORMAT_VERSION", "OperatorCache", "get_operators", "default_cache_dir", "operator_key"]
+__all__ = ["FORMAT_VERSION", "OperatorCache", "default_cache_dir", "get_operators", "mesh_digest", "operator_key"]
 
 #: Bumped whenever the operators or the file layout change (old entries are then ignored).
 FORMAT_VERSION = 1
@@ -77,13 +77,12 @@ def _canonical(vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray | None
     return v, np.ascontiguousarray(f, dtype="<i8")
 
 
-def operator_key(
-    vertices: Any, faces: Any, k_eig: int = 128, *, method: str = "auto", eps_mode: str = "reference"
-) -> str:
-    """The hex SHA-256 cache key of an operator request (module docstring)."""
+def mesh_digest(prefix: str, vertices: Any, faces: Any) -> str:
+    """Hex SHA-256 of ``prefix`` and the canonical bytes of a mesh (float64 vertices, int64 faces or
+    the marker "cloud"): the content part of every cache key."""
     v, f = _canonical(vertices, faces)
     h = hashlib.sha256()
-    h.update(f"scantalk-operators/v{FORMAT_VERSION}/k={int(k_eig)}/{method}/{eps_mode}/".encode())
+    h.update(prefix.encode())
     h.update(f"V={v.shape}".encode())
     h.update(v.reshape(-1).view(np.uint8).data)
     if f is None:
@@ -92,6 +91,13 @@ def operator_key(
         h.update(f"F={f.shape}".encode())
         h.update(f.reshape(-1).view(np.uint8).data)
     return h.hexdigest()
+
+
+def operator_key(
+    vertices: Any, faces: Any, k_eig: int = 128, *, method: str = "auto", eps_mode: str = "reference"
+) -> str:
+    """The hex SHA-256 cache key of an operator request (module docstring)."""
+    return mesh_digest(f"scantalk-operators/v{FORMAT_VERSION}/k={int(k_eig)}/{method}/{eps_mode}/", vertices, faces)
 
 
 def _digest(arrays: dict[str, np.ndarray]) -> str:

@@ -22,6 +22,7 @@ from scantalk.nn.diffusion_net import TorchOperators
 from scantalk.nn.windows import (
     POSITIONS_PER_S,
     blend_weights,
+    cross_fade_into,
     merge_threshold,
     model_operators,
     window_frames,
@@ -132,11 +133,7 @@ def predict_displacements(
             disp, enc_s, dec_s = predict_window(model, geometry, tops, waveform[s0:s1], b - a, device)
             audio_s += enc_s
             decode_s += dec_s
-            ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
-            ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
-            w = blend_weights(b - a, ramp_in, ramp_out)
-            out[a:b] += disp * w[:, None, None]
-            weight[a:b] += w
+            cross_fade_into(out, weight, disp, plan, i)
             if progress is not None:
                 progress(i + 1, len(plan))
     out /= weight[:, None, None]

@@ -14,8 +14,8 @@ from scantalk.constants import SAMPLE_RATE
 from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 
-__all__ = ["POSITIONS_PER_S", "blend_weights", "merge_threshold", "model_operators", "window_frames", "window_plan",
-           "window_samples"]
+__all__ = ["POSITIONS_PER_S", "blend_weights", "cross_fade_into", "merge_threshold", "model_operators", "window_frames",
+           "window_plan", "window_samples"]
 
 #: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
 POSITIONS_PER_S = 50
@@ -83,3 +83,15 @@ def blend_weights(n: int, ramp_in: int, ramp_out: int) -> np.ndarray:
 def window_samples(a: int, b: int, fps: float, num_samples: int) -> tuple[int, int]:
     """The sample range [s0, s1) at 16 kHz of frames [a, b) (clipped to the audio's ``num_samples``)."""
     return int(round(a / fps * SAMPLE_RATE)), min(int(round(b / fps * SAMPLE_RATE)), int(num_samples))
+
+
+def cross_fade_into(out: np.ndarray, weight: np.ndarray, values: np.ndarray, plan: list[tuple[int, int]],
+                    i: int) -> None:
+    """Add window ``i`` of ``plan`` ((b - a, ...) ``values``) into ``out[a:b]`` with its cross-fade
+    weights, and the weights into ``weight[a:b]``; ``out / weight`` is then the blended result."""
+    a, b = plan[i]
+    ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
+    ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
+    w = blend_weights(b - a, ramp_in, ramp_out)
+    out[a:b] += values * w.reshape(-1, *([1] * (values.ndim - 1)))
+    weight[a:b] += w

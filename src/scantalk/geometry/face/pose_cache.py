@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from scantalk.atomic import atomic_path
-from scantalk.geometry.cache import _canonical, default_cache_dir
+from scantalk.geometry.cache import default_cache_dir, mesh_digest
 from scantalk.geometry.face.pose import PoseFit, estimate_pose
 
 __all__ = ["FORMAT_VERSION", "cached_pose", "pose_key"]
@@ -48,16 +48,7 @@ def _code_digest() -> str:
 
 def pose_key(vertices: Any, faces: Any, seed: int = 0) -> str:
     """The hex SHA-256 cache key of a pose fit of this mesh (module docstring)."""
-    v, f = _canonical(vertices, faces)
-    h = hashlib.sha256()
-    h.update(f"scantalk-pose/v{FORMAT_VERSION}/seed={int(seed)}/{_code_digest()}/V={v.shape}".encode())
-    h.update(v.reshape(-1).view(np.uint8).data)
-    if f is None:
-        h.update(b"cloud")
-    else:
-        h.update(f"F={f.shape}".encode())
-        h.update(f.reshape(-1).view(np.uint8).data)
-    return h.hexdigest()
+    return mesh_digest(f"scantalk-pose/v{FORMAT_VERSION}/seed={int(seed)}/{_code_digest()}/", vertices, faces)
 
 
 def _plain(value: Any) -> Any:

@@ -15,6 +15,7 @@ Each function computes what its torch counterpart computes (same float32 weights
 
 from __future__ import annotations
 
+import itertools
 from collections.abc import Mapping
 from typing import Any
 
@@ -88,7 +89,7 @@ class _Splitter:
     def _ranges(self, n: int) -> list[slice]:
         k = min(self.workers, n)
         edges = np.linspace(0, n, k + 1).round().astype(int)
-        return [slice(int(a), int(b)) for a, b in zip(edges[:-1], edges[1:])]
+        return [slice(int(a), int(b)) for a, b in itertools.pairwise(edges)]
 
     def split(self, fn: Any, n: int) -> None:
         """``fn(slice)`` over ``workers`` contiguous ranges of range(n)."""

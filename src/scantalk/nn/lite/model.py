@@ -26,7 +26,12 @@ from scantalk.errors import AudioError, CheckpointError, ConfigError
 from scantalk.frames import num_frames
 from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames
 from scantalk.nn.lite.diffusion_net import LiteDiffusionNet, LiteOperators
-from scantalk.nn.windows import POSITIONS_PER_S, blend_weights, window_plan, window_samples
+from scantalk.nn.windows import (
+    POSITIONS_PER_S,
+    cross_fade_into,
+    window_plan,
+    window_samples,
+)
 
 __all__ = ["LiteConfig", "LiteScanTalk", "load_lite_model", "predict_displacements"]
 
@@ -147,7 +152,7 @@ def load_lite_model(directory: str | Path, *, cache_dir: str | Path | None = Non
 
     try:
         weights = load_file(str(d / _WEIGHTS))
-    except Exception as exc:  # noqa: BLE001 - any unreadable file
+    except Exception as exc:
         raise CheckpointError(f"{d / _WEIGHTS}: cannot read the weights ({exc})") from exc
     if _whisper_source(doc) == "included":
         n = len(_AUDIO_PREFIX)
@@ -208,11 +213,7 @@ def predict_displacements(
             disp = model.decode(geometry, latent, ops, workers=workers)
             audio_s += tb - ta
             decode_s += time.perf_counter() - tb
-            ramp_in = (plan[i - 1][1] - a) if i > 0 else 0
-            ramp_out = (b - plan[i + 1][0]) if i + 1 < len(plan) else 0
-            w = blend_weights(b - a, ramp_in, ramp_out)
-            out[a:b] += disp * w[:, None, None]
-            weight[a:b] += w
+            cross_fade_into(out, weight, disp, plan, i)
             if progress is not None:
                 progress(i + 1, len(plan))
     finally:
