@@ -222,8 +222,6 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
                    "--overwrite", "--json", "--window", str(args.stream_window), "--lookahead", str(args.lookahead)]
             row = repeat("stream_60s", [cmd], env, work, n_long, audio_s=60.0)
             row["window_s"], row["lookahead_s"] = args.stream_window, args.lookahead
-            if (work / "out60.npz").is_file():
-                row["vs_offline"] = stream_difference(work / "stream.npz", work / "out60.npz", FLAME)
             rows.append(row)
         if want("threads"):
             for busy in (False, True):
@@ -239,6 +237,11 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
                         row = repeat(name, [cmd], env, work, args.repeats_threads, audio_s=5.0)
                     row["busy"] = busy
                     rows.append(row)
+        # after every timed case: reading two 60 s animations grows this process by hundreds of MB, and a
+        # child forked later would report that as its own peak RSS (Linux carries the RSS over fork + exec)
+        stream = next((r for r in rows if r["case"] == "stream_60s"), None)
+        if stream is not None and (work / "out60.npz").is_file():
+            stream["vs_offline"] = stream_difference(work / "stream.npz", work / "out60.npz", FLAME)
     finally:
         shutil.rmtree(work, ignore_errors=True)
     for r in rows:
