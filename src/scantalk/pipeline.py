@@ -235,14 +235,12 @@ def numpy_engine(model: Any, device: str, engine: str, vertex_frames: int) -> An
         from scantalk.nn.lite import load_lite_model
 
         lite = load_lite_model(path)
-    if engine == "numpy":
-        if lite is None:
-            raise ConfigError(
-                "the numpy engine runs checkpoint directories with the default model's architecture (Whisper "
-                "tiny.en, BiLSTM) on the CPU, once the Whisper conversion is cached (run once with --engine torch); "
-                f"it cannot run {model if model is not None else 'this model'} on {device}"
-            )
-        return lite
+    if engine == "numpy" and lite is None:
+        raise ConfigError(
+            "the numpy engine runs checkpoint directories with the default model's architecture (Whisper "
+            "tiny.en, BiLSTM) on the CPU, once the Whisper conversion is cached (run once with --engine torch); "
+            f"it cannot run {model if model is not None else 'this model'} on {device}"
+        )
     return lite
 
 
@@ -300,7 +298,7 @@ def animate(
         max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
         window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
         encoder_window_s: the audio encoder's padded window in seconds (None = its full window, 30 s
-            for Whisper; see :func:`scantalk.nn.inference.encoder_window`).
+            for Whisper; see :func:`scantalk.nn.windows.encoder_window`).
         progress: called as ``progress(done, total)`` after each window.
         threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
             (the usable cores minus the current load, so that shared cores are never oversubscribed),

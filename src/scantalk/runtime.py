@@ -38,7 +38,7 @@ from typing import Any
 from scantalk.errors import ConfigError
 
 __all__ = ["ThreadPlan", "apply_threads", "available_cores", "cgroup_cpu_limit", "current_plan", "decide_threads",
-           "load_average"]
+           "frame_spans", "load_average"]
 
 log = logging.getLogger(__name__)
 
@@ -184,3 +184,13 @@ def apply_threads(plan: ThreadPlan | int | None = None, *, torch_too: bool = Tru
     _current = plan
     log.debug("threads: %s", plan)
     return plan
+
+
+def frame_spans(total: int, chunk: int, workers: int = 1) -> list[tuple[int, int]]:
+    """Frame ranges [s, e) covering ``total`` frames in chunks of at most ``chunk``; with several
+    workers, equal chunks in as many rounds as ``chunk`` needs (45 frames on 2 workers: 4 x 12, not
+    16 + 16 + 13, where one worker would sit idle in the second round)."""
+    if workers > 1:
+        rounds = -(-total // (chunk * workers))
+        chunk = -(-total // (rounds * workers))
+    return [(s, min(total, s + chunk)) for s in range(0, total, chunk)]

@@ -82,7 +82,7 @@ class FaceStream:
         window_s, lookahead_s: the window and its overlap with the next (seconds); every frame sees
             at least ``lookahead_s`` of future audio; at most half the window.
         encoder_window_s: the audio encoder's padded window (seconds; see
-            :func:`scantalk.nn.inference.encoder_window`); None = its full window (Whisper: 30 s).
+            :func:`scantalk.nn.windows.encoder_window`); None = its full window (Whisper: 30 s).
         sample_rate, channels: what :meth:`feed` receives.
         device, threads: torch device and threads (None = :mod:`scantalk.runtime`'s choice).
         on_frames: called as ``on_frames(first_index, vertices (k, V, 3))`` when frames are final.

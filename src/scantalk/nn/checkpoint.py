@@ -30,6 +30,14 @@ import torch
 from scantalk._version import __version__
 from scantalk.atomic import atomic_path, atomic_write_bytes
 from scantalk.errors import CheckpointError, ConfigError
+from scantalk.nn.checkpoint_format import (
+    AUDIO_PREFIX,
+    CARD_NAME,
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    CONFIG_NAME,
+    WEIGHTS_NAME,
+)
 from scantalk.nn.reference_keys import (
     infer_reference_config,
     is_reference_state_dict,
@@ -48,11 +56,6 @@ __all__ = [
     "save_checkpoint",
 ]
 
-CHECKPOINT_FORMAT = "scantalk-checkpoint"
-CHECKPOINT_VERSION = 1
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-CARD_NAME = "README.md"
 
 
 # ------------------------------------------------------------------------------------------------
@@ -91,9 +94,6 @@ def _default_card(cfg: ScanTalkConfig, n_params: int, extra: str | None) -> str:
     if extra:
         lines += ["", extra.strip()]
     return "\n".join(lines) + "\n"
-
-
-AUDIO_PREFIX = "audio_encoder."
 
 
 def save_checkpoint(model: ScanTalk, directory: str | os.PathLike[str], card: str | None = None,

@@ -8,21 +8,19 @@ config's ``k_eig``, ``operator_method`` and ``eps_mode``) and the same number of
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
 import torch
 
-from scantalk.errors import ConfigError
 from scantalk.frames import num_frames
 from scantalk.geometry.operators import SurfaceOperators
 from scantalk.nn.diffusion_net import TorchOperators
 from scantalk.nn.windows import (
-    POSITIONS_PER_S,
     blend_weights,
     cross_fade_into,
+    encoder_window,
     merge_threshold,
     model_operators,
     window_frames,
@@ -42,31 +40,6 @@ __all__ = [
     "predict_displacements",
     "window_plan",
 ]
-
-
-@contextmanager
-def encoder_window(model: Any, seconds: float | None) -> Iterator[None]:
-    """Within the block, the model's audio encoder encodes audio that fits in ``seconds`` as ONE padded
-    window of that length instead of its full window (Whisper: 30 s, 1500 positions), then restores it.
-
-    None keeps the full window (what the training features use). A shorter window is several times
-    faster on short audio (streaming windows of a second or two) and changes the output a little
-    (the attention sees less padding; ``benchmarks/whisper_window.py`` measures how much). Encoders
-    without a fixed window (HuBERT, wav2vec 2.0, WavLM) ignore it.
-    """
-    enc = getattr(model, "audio_encoder", None)
-    if seconds is None or not hasattr(enc, "inference_positions"):
-        yield
-        return
-    if not (np.isfinite(seconds) and seconds > 0):
-        raise ConfigError(f"the encoder window must be a positive number of seconds, got {seconds}")
-    full = int(enc.config.max_source_positions)
-    old = enc.inference_positions
-    enc.inference_positions = min(full, max(1, int(round(seconds * POSITIONS_PER_S))))
-    try:
-        yield
-    finally:
-        enc.inference_positions = old
 
 
 def predict_window(model: Any, geometry: torch.Tensor, tops: TorchOperators, waveform: np.ndarray,

@@ -6,16 +6,19 @@ and streaming (:mod:`scantalk.stream`), so that all of them cut long audio into 
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
 
 from scantalk.constants import SAMPLE_RATE
+from scantalk.errors import ConfigError
 from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 
-__all__ = ["POSITIONS_PER_S", "blend_weights", "cross_fade_into", "merge_threshold", "model_operators", "window_frames",
-           "window_plan", "window_samples"]
+__all__ = ["POSITIONS_PER_S", "blend_weights", "cross_fade_into", "encoder_window", "merge_threshold", "model_operators",
+           "whisper_window_positions", "window_frames", "window_plan", "window_samples"]
 
 #: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
 POSITIONS_PER_S = 50
@@ -95,3 +98,43 @@ def cross_fade_into(out: np.ndarray, weight: np.ndarray, values: np.ndarray, pla
     w = blend_weights(b - a, ramp_in, ramp_out)
     out[a:b] += values * w.reshape(-1, *([1] * (values.ndim - 1)))
     weight[a:b] += w
+
+
+def whisper_window_positions(num_samples: int, full: int, short: int | None) -> int:
+    """Whisper encoder positions per window for a clip of ``num_samples`` samples at 16 kHz: the full
+    window (``full`` positions), or the shorter ``short`` one when it is set and the clip fits in it.
+
+    Raises:
+        ConfigError: ``short`` outside [1, full].
+    """
+    if short is None:
+        return int(full)
+    short = int(short)
+    if not 1 <= short <= full:
+        raise ConfigError(f"whisper inference_positions must be in [1, {full}], got {short}")
+    return short if num_samples <= short * (SAMPLE_RATE // POSITIONS_PER_S) else int(full)
+
+
+@contextmanager
+def encoder_window(model: Any, seconds: float | None) -> Iterator[None]:
+    """Within the block, the model's audio encoder encodes audio that fits in ``seconds`` as ONE padded
+    window of that length instead of its full window (Whisper: 30 s, 1500 positions), then restores it.
+
+    None keeps the full window (what the training features use). A shorter window is several times
+    faster on short audio (streaming windows of a second or two) and changes the output a little
+    (the attention sees less padding; ``benchmarks/whisper_window.py`` measures how much). Encoders
+    without a fixed window (HuBERT, wav2vec 2.0, WavLM) ignore it.
+    """
+    enc = getattr(model, "audio_encoder", None)
+    if seconds is None or not hasattr(enc, "inference_positions"):
+        yield
+        return
+    if not (np.isfinite(seconds) and seconds > 0):
+        raise ConfigError(f"the encoder window must be a positive number of seconds, got {seconds}")
+    full = int(enc.max_positions)
+    old = enc.inference_positions
+    enc.inference_positions = min(full, max(1, int(round(seconds * POSITIONS_PER_S))))
+    try:
+        yield
+    finally:
+        enc.inference_positions = old

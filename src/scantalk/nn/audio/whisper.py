@@ -36,6 +36,7 @@ from scantalk.nn.audio.frames import whisper_output_length
 from scantalk.nn.audio.mel import log_mel_spectrogram
 from scantalk.nn.audio.sources import local_dir, pretrained_failed
 from scantalk.nn.audio.whisper_ct2 import load_whisper_encoder_weights
+from scantalk.nn.windows import whisper_window_positions
 
 __all__ = ["WhisperDims", "WhisperEncoderLayer", "WhisperScanTalkEncoder", "build_whisper_encoder"]
 
@@ -180,20 +181,19 @@ class WhisperScanTalkEncoder(AudioEncoder):
         """Samples per Whisper window (480,000 = 30 s for 1500 positions)."""
         return _MEL_PER_POSITION * int(self.config.max_source_positions) * 160
 
+    @property
+    def max_positions(self) -> int:
+        """Encoder positions of Whisper's full window (1500 = 30 s)."""
+        return int(self.config.max_source_positions)
+
     def window_positions(self, num_samples: int) -> int:
         """Encoder positions per window for a clip of ``num_samples`` samples (16 kHz).
 
         The full window, except in eval mode with :attr:`inference_positions` set and a clip that fits
-        in that shorter window.
+        in that shorter window (:func:`scantalk.nn.windows.whisper_window_positions`).
         """
-        full = int(self.config.max_source_positions)
-        short = self.inference_positions
-        if short is None or self.training:
-            return full
-        short = int(short)
-        if not 1 <= short <= full:
-            raise ConfigError(f"whisper inference_positions must be in [1, {full}], got {short}")
-        return short if num_samples <= _MEL_PER_POSITION * short * 160 else full
+        return whisper_window_positions(num_samples, self.max_positions,
+                                        None if self.training else self.inference_positions)
 
     def encode_mel(self, mel: torch.Tensor, positions: int | None = None) -> torch.Tensor:
         """(B, n_mels, 2 * positions) log-mel -> (B, positions, d_model) hidden states (Whisper's encoder).

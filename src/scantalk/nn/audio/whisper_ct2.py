@@ -346,15 +346,25 @@ def _atomic_save(tensors: dict[str, torch.Tensor], metadata: dict[str, str], des
         save_file(tensors, str(tmp), metadata=metadata)
 
 
-def _read_cache(cached: Path, source_size: int) -> tuple[dict[str, Any], dict[str, torch.Tensor]] | None:
-    """The cached conversion (memory-mapped by safetensors), or None when absent, stale or unreadable."""
+def _cache_file(root: str | os.PathLike[str] | None, name: str, digest: str) -> Path:
+    """The conversion cache entry of a model.bin (``name``, its sha256) under the cache ``root``."""
+    base = Path(root) if root is not None else scantalk_cache_dir()
+    return base / "whisper" / f"{name}-{digest[:16]}-v{CONVERSION_VERSION}.safetensors"
+
+
+def _read_cache(cached: Path, source_size: int, framework: str = "pt") -> tuple[dict[str, Any], dict[str, Any]] | None:
+    """The cached conversion (memory-mapped by safetensors) as torch tensors (``"pt"``) or numpy arrays
+    (``"numpy"``, no torch import), or None when absent, stale or unreadable."""
     if not cached.is_file():
         return None
     try:
         from safetensors import safe_open
-        from safetensors.torch import load_file
 
-        with safe_open(str(cached), framework="pt") as f:
+        if framework == "pt":
+            from safetensors.torch import load_file
+        else:
+            from safetensors.numpy import load_file
+        with safe_open(str(cached), framework=framework) as f:
             meta = f.metadata() or {}
         if int(meta.get("source_size", -1)) != source_size:
             log.warning("ignoring stale Whisper cache %s (made from a different model.bin); converting again", cached)
@@ -365,13 +375,6 @@ def _read_cache(cached: Path, source_size: int) -> tuple[dict[str, Any], dict[st
         return None
 
 
-def _pinned_cache_file(cache_dir: str | os.PathLike[str] | None = None) -> tuple[Path, int]:
-    """(cache file, size of model.bin) of the pinned tiny.en conversion."""
-    model_file = default_whisper_model_dir() / "model.bin"
-    root = Path(cache_dir) if cache_dir is not None else scantalk_cache_dir()
-    return root / "whisper" / f"tiny.en-{PINNED_SHA256[:16]}-v{CONVERSION_VERSION}.safetensors", model_file.stat().st_size
-
-
 def cached_encoder_arrays(cache_dir: str | os.PathLike[str] | None = None
                           ) -> tuple[dict[str, Any], dict[str, np.ndarray]] | None:
     """The pinned tiny.en conversion as numpy arrays, from the cache only (no torch import).
@@ -380,23 +383,10 @@ def cached_encoder_arrays(cache_dir: str | os.PathLike[str] | None = None
     converts ``model.bin`` once) or the pinned package is not installed.
     """
     try:
-        cached, size = _pinned_cache_file(cache_dir)
+        size = (default_whisper_model_dir() / "model.bin").stat().st_size
     except (CheckpointError, OSError):
         return None
-    if not cached.is_file():
-        return None
-    try:
-        from safetensors import safe_open
-
-        with safe_open(str(cached), framework="numpy") as f:
-            meta = f.metadata() or {}
-            if int(meta.get("source_size", -1)) != size:
-                return None
-            arrays = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118 - safe_open has no iterator
-        return json.loads(meta["whisper_config"]), arrays
-    except Exception as exc:  # noqa: BLE001 - a bad entry is converted again by the torch path
-        log.warning("ignoring unreadable Whisper cache %s (%s)", cached, exc)
-        return None
+    return _read_cache(_cache_file(cache_dir, "tiny.en", PINNED_SHA256), size, framework="numpy")
 
 
 def load_whisper_encoder_weights(
@@ -429,9 +419,7 @@ def load_whisper_encoder_weights(
         raise CheckpointError(f"{model_file}: CTranslate2 Whisper model.bin not found")
     size = model_file.stat().st_size
     digest = PINNED_SHA256 if pinned else file_sha256(model_file)
-    root = Path(cache_dir) if cache_dir is not None else scantalk_cache_dir()
-    name = "tiny.en" if pinned else model_file.parent.name
-    cached = root / "whisper" / f"{name}-{digest[:16]}-v{CONVERSION_VERSION}.safetensors"
+    cached = _cache_file(cache_dir, "tiny.en" if pinned else model_file.parent.name, digest)
     hit = _read_cache(cached, size)
     if hit is not None:
         return hit

@@ -32,7 +32,7 @@ from scantalk.errors import ConfigError, MeshError, OperatorError
 from scantalk.nn.diffusion_net import reference
 from scantalk.nn.diffusion_net.operators import StackedGradient, TorchOperators
 from scantalk.nn.diffusion_net.reference import heat_coefficients
-from scantalk.runtime import current_plan
+from scantalk.runtime import current_plan, frame_spans
 
 __all__ = ["DiffusionNet", "DiffusionNetBlock", "Workspace"]
 
@@ -402,14 +402,9 @@ class DiffusionNet(reference.DiffusionNet):
         outs = []
         if self._fast_path(trace):
             workers = min(self._frame_workers(ops), batch)
+            spans = frame_spans(batch, chunk, workers)
             if workers > 1:
-                # equal chunks, as many rounds as `chunk` needs: 45 frames on 2 workers run as 4 x 12,
-                # not 16 + 16 + 13 (three rounds' work in two rounds, one worker idle in the second)
-                rounds = -(-batch // (chunk * workers))
-                size = -(-batch // (rounds * workers))
-                spans = [(s, min(batch, s + size)) for s in range(0, batch, size)]
                 return torch.cat(_parallel_chunks(self, first_infer_for, spans, ops, workers), 0)
-            spans = [(s, min(batch, s + chunk)) for s in range(0, batch, chunk)]
             ws = Workspace(ops.device, ops.dtype)
             for s, e in spans:
                 outs.append(self._chunk_infer(first_infer_for(s, e), e - s, ops, ws))

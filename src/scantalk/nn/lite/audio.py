@@ -23,8 +23,9 @@ import numpy as np
 from scipy.special import erf
 
 from scantalk.constants import SAMPLE_RATE
-from scantalk.errors import CheckpointError, ConfigError
+from scantalk.errors import CheckpointError
 from scantalk.nn.audio.mel_filters import mel_filter_bank
+from scantalk.nn.windows import whisper_window_positions
 
 __all__ = ["LiteBiLSTM", "LiteWhisperEncoder", "interpolate_frames", "log_mel"]
 
@@ -156,17 +157,12 @@ class LiteWhisperEncoder:
                 })
         except KeyError as exc:
             raise CheckpointError(f"Whisper weights: missing {exc.args[0]}") from None
-        #: as WhisperScanTalkEncoder.inference_positions (see scantalk.nn.inference.encoder_window)
+        #: as WhisperScanTalkEncoder.inference_positions (see scantalk.nn.windows.encoder_window)
         self.inference_positions: int | None = None
 
     def window_positions(self, num_samples: int) -> int:
         """Encoder positions per window (the full window unless a shorter one is set and fits)."""
-        short = self.inference_positions
-        if short is None:
-            return self.max_positions
-        if not 1 <= int(short) <= self.max_positions:
-            raise ConfigError(f"whisper inference_positions must be in [1, {self.max_positions}], got {short}")
-        return int(short) if num_samples <= _MEL_PER_POSITION * int(short) * _HOP else self.max_positions
+        return whisper_window_positions(num_samples, self.max_positions, self.inference_positions)
 
     def encode_mel(self, mel: np.ndarray, positions: int, workers: int = 1) -> np.ndarray:
         """(n_mels, 2 P) log-mel of one window -> (P, d_model) hidden states.

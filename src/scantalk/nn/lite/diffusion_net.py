@@ -22,6 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from scantalk.errors import CheckpointError, MeshError
+from scantalk.runtime import frame_spans
 
 __all__ = ["LiteDiffusionNet", "LiteOperators", "heat_coefficients", "significant_modes"]
 
@@ -274,12 +275,9 @@ class LiteDiffusionNet:
             return (h.reshape(v * b, c) @ self.last_w + self.last_b).reshape(v, b, -1).transpose(1, 0, 2)
 
         workers = max(1, min(int(workers), total))
+        spans = frame_spans(total, frame_chunk, workers)
         if workers == 1:
-            spans = [(s, min(total, s + frame_chunk)) for s in range(0, total, frame_chunk)]
-            return np.concatenate([chunk(sp_) for sp_ in spans], 0)
-        rounds = -(-total // (frame_chunk * workers))
-        size = -(-total // (rounds * workers))
-        spans = [(s, min(total, s + size)) for s in range(0, total, size)]
+            return np.concatenate([chunk(span) for span in spans], 0)
         return np.concatenate(_parallel(chunk, spans, workers), 0)
 
 

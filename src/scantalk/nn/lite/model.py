@@ -22,20 +22,25 @@ from typing import Any
 import numpy as np
 
 from scantalk.constants import MIN_SAMPLES
-from scantalk.errors import AudioError, CheckpointError, ConfigError
+from scantalk.errors import AudioError, CheckpointError
 from scantalk.frames import num_frames
+from scantalk.nn.checkpoint_format import (
+    AUDIO_PREFIX,
+    CHECKPOINT_FORMAT,
+    CONFIG_NAME,
+    WEIGHTS_NAME,
+)
 from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames
 from scantalk.nn.lite.diffusion_net import LiteDiffusionNet, LiteOperators
 from scantalk.nn.windows import (
-    POSITIONS_PER_S,
     cross_fade_into,
+    encoder_window,
     window_plan,
     window_samples,
 )
 
 __all__ = ["LiteConfig", "LiteScanTalk", "load_lite_model", "predict_displacements"]
 
-_CONFIG, _WEIGHTS = "config.json", "model.safetensors"
 
 
 @dataclass(frozen=True)
@@ -94,7 +99,6 @@ class LiteScanTalk:
 
 
 _WHISPER_DIMS = ("d_model", "encoder_layers", "encoder_attention_heads", "num_mel_bins", "max_source_positions")
-_AUDIO_PREFIX = "audio_encoder."
 
 
 def _whisper_source(doc: dict[str, Any]) -> str | None:
@@ -123,7 +127,7 @@ def _supported(doc: dict[str, Any], directory: Path) -> LiteConfig | None:
                           fps=float(m.get("fps", 30.0)), temporal_layers=int(m.get("temporal_layers", 3)),
                           decoder_frame_chunk=int(m.get("decoder_frame_chunk", 16)))
     except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"{directory / _CONFIG}: invalid model config ({exc})") from None
+        raise CheckpointError(f"{directory / CONFIG_NAME}: invalid model config ({exc})") from None
 
 
 def load_lite_model(directory: str | Path, *, cache_dir: str | Path | None = None) -> LiteScanTalk | None:
@@ -136,27 +140,28 @@ def load_lite_model(directory: str | Path, *, cache_dir: str | Path | None = Non
 
     d = Path(directory)
     try:
-        doc = json.loads((d / _CONFIG).read_text(encoding="utf-8"))
+        doc = json.loads((d / CONFIG_NAME).read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return None  # the torch loader gives the precise error
-    if not isinstance(doc, dict) or doc.get("format") != "scantalk-checkpoint":
+    if not isinstance(doc, dict) or doc.get("format") != CHECKPOINT_FORMAT:
         return None
     config = _supported(doc, d)
     if config is None:
         return None
-    if _whisper_source(doc) == "cache":
+    source = _whisper_source(doc)
+    if source == "cache":
         whisper = cached_encoder_arrays(cache_dir)
         if whisper is None:
             return None
     from safetensors.numpy import load_file
 
     try:
-        weights = load_file(str(d / _WEIGHTS))
+        weights = load_file(str(d / WEIGHTS_NAME))
     except Exception as exc:
-        raise CheckpointError(f"{d / _WEIGHTS}: cannot read the weights ({exc})") from exc
-    if _whisper_source(doc) == "included":
-        n = len(_AUDIO_PREFIX)
-        whisper = (doc["model"]["audio"]["hf_config"], {k[n:]: v for k, v in weights.items() if k.startswith(_AUDIO_PREFIX)})
+        raise CheckpointError(f"{d / WEIGHTS_NAME}: cannot read the weights ({exc})") from exc
+    if source == "included":
+        n = len(AUDIO_PREFIX)
+        whisper = (doc["model"]["audio"]["hf_config"], {k[n:]: v for k, v in weights.items() if k.startswith(AUDIO_PREFIX)})
     return LiteScanTalk(config, weights, LiteWhisperEncoder(*whisper))
 
 
@@ -197,14 +202,8 @@ def predict_displacements(
     plan = window_plan(total, fps, window_s, overlap_s)
     out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
     weight = np.zeros(total, dtype=np.float32)
-    enc = model.audio_encoder
-    old = enc.inference_positions
-    if encoder_window_s is not None:
-        if not (np.isfinite(encoder_window_s) and encoder_window_s > 0):
-            raise ConfigError(f"the encoder window must be a positive number of seconds, got {encoder_window_s}")
-        enc.inference_positions = min(enc.max_positions, max(1, int(round(encoder_window_s * POSITIONS_PER_S))))
     audio_s = decode_s = 0.0
-    try:
+    with encoder_window(model, encoder_window_s):
         for i, (a, b) in enumerate(plan):
             s0, s1 = window_samples(a, b, fps, wave.shape[0])
             ta = time.perf_counter()
@@ -216,8 +215,6 @@ def predict_displacements(
             cross_fade_into(out, weight, disp, plan, i)
             if progress is not None:
                 progress(i + 1, len(plan))
-    finally:
-        enc.inference_positions = old
     out /= weight[:, None, None]
     timings.update(audio_encoder_s=audio_s, decoder_s=decode_s, windows=float(len(plan)))
     return out, timings
