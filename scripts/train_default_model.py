@@ -61,7 +61,7 @@ def stage_lowres(run: Path) -> None:
     print(f"lowres: {len(s['splits']['train'])} training, {len(s['splits']['val'])} validation sequences")
 
 
-PREVIOUS_COMMIT = "95597f5"  # the default model before this recipe (warm start, speed comparison)
+PREVIOUS_COMMIT = "1f5fc40"  # the default model before this recipe (warm start, speed comparison)
 
 
 def previous_model(run: Path) -> Path:
@@ -77,29 +77,29 @@ def previous_model(run: Path) -> Path:
 
 
 def _initial_model(run: Path) -> Path:
-    """The starting point: the configured architecture with the previous default model's weights
-    (same architecture; warm start) where it has them, else a small random last decoder layer (the
-    reference zero-initialises it, which imported checkpoints keep; ours need not). The frozen
-    Whisper weights are the installed tiny.en either way, saved with the configured encoder config
-    so that the run's feature cache keys match."""
+    """The starting point: the configured architecture filled from the previous default model.
+
+    The previous model had the paper's speech path (audio embedding and BiLSTM at the latent width,
+    32); the configured one is wider (``temporal_width``). :func:`scantalk.train.widen.widen_speech_path`
+    embeds the trained BiLSTM in the wider one, so training starts from the previous model's function
+    with new units to learn (small random weights), and copies the mesh encoder and decoder. The frozen
+    Whisper weights are the installed tiny.en either way, saved with the configured encoder config so
+    that the run's feature cache keys match."""
     import torch
 
     from scantalk.nn.checkpoint import load_model, save_checkpoint
     from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
     from scantalk.train.config import load_config
+    from scantalk.train.widen import widen_speech_path
 
-    out = run / "init_prev"
+    out = run / f"init_from_{PREVIOUS_COMMIT}"
     if (out / "model.safetensors").exists():
         return out
     cfg = load_config(CONFIG)
     torch.manual_seed(cfg.train.seed)
     model = ScanTalk(ScanTalkConfig.from_dict(dict(cfg.model)))
-    lin = model.decoder.last_lin
-    torch.nn.init.normal_(lin.weight, std=1e-3 / lin.weight.shape[1] ** 0.5)
-    torch.nn.init.zeros_(lin.bias)
-    prev = load_model(previous_model(run))
-    state = {k: v for k, v in prev.state_dict().items() if not k.startswith("audio_encoder.")}
-    model.load_state_dict(state, strict=False)
+    widen_speech_path(load_model(previous_model(run)), model, noise_std=0.01,
+                      generator=torch.Generator().manual_seed(cfg.train.seed))
     save_checkpoint(model, out)
     return out
 
@@ -182,7 +182,7 @@ def training_summary(run: Path) -> dict:
         "augmented_share": aug / max(len(lowres["splits"]["train"]), 1),
         "train_vertices_min": int(min(verts)), "train_vertices_max": int(max(verts)),
         "lr": cfg.optim.lr, "lr_steps": [list(x) for x in cfg.optim.lr_steps], "decode_frames": cfg.train.decode_frames,
-        "warm_start": f"the previous default model (git {PREVIOUS_COMMIT}), same architecture",
+        "warm_start": f"the previous default model (git {PREVIOUS_COMMIT}), its BiLSTM embedded in the wider one",
         "loss": {k: getattr(cfg.loss, k) for k in ("mse", "lip", "velocity", "lip_gap", "still", "still_peak")},
         "best_step": best_step,
         "best_metric": str(best_meta.get("best_metric_name", cfg.train.best_metric)),

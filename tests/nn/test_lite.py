@@ -105,6 +105,33 @@ def test_stages_match_their_torch_counterparts(whisper_model):
     assert isinstance(engine.audio_encoder, LiteWhisperEncoder) and isinstance(engine.lstm, LiteBiLSTM)
 
 
+def test_a_wider_speech_path_runs_on_the_engine(tmp_path):
+    import dataclasses
+
+    torch.manual_seed(3)
+    cfg = ScanTalkConfig(latent=8, width=8, n_block=1, mlp_hidden=(8,), k_eig=16, temporal_layers=2, temporal_width=20,
+                         audio=AudioEncoderConfig(kind="whisper", hf_config=WHISPER, freeze="all"))
+    model = ScanTalk(cfg).eval()
+    directory = save_checkpoint(model, tmp_path / "wide")
+    engine = lite.load_lite_model(directory)
+    assert engine is not None and engine.projection is not None
+    wave = _speech(0.9, seed=4)
+    with torch.inference_mode():
+        ref = model.encode_audio(torch.from_numpy(wave)[None], 27).numpy()[0]
+    got = engine.encode_audio(wave, 27)
+    assert got.shape == (27, 8)
+    np.testing.assert_allclose(got, ref, atol=1e-4)
+    # a checkpoint that lost its projection is refused, not run without it
+    from safetensors.numpy import load_file, save_file
+
+    weights = load_file(str(directory / "model.safetensors"))
+    del weights["temporal_projection.weight"]
+    save_file(weights, str(directory / "model.safetensors"))
+    with pytest.raises(CheckpointError, match="temporal_projection"):
+        lite.load_lite_model(directory)
+    assert dataclasses.replace(cfg, temporal_width=0).speech_width == 8
+
+
 def test_what_the_engine_does_not_run_is_left_to_torch(tiny_model_dir, whisper_model, tmp_path):
     assert lite.load_lite_model(tiny_model_dir) is None  # the log-mel encoder
     assert lite.load_lite_model(tmp_path) is None  # not a checkpoint

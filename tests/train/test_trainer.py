@@ -375,3 +375,15 @@ def test_decode_frames_trains_on_random_windows_and_still_learns(tiny, tmp_path:
     assert win.history[0]["train_loss"] != pytest.approx(full.history[0]["train_loss"], rel=1e-6)
     with pytest.raises(ConfigError, match="decode_frames"):
         _cfg(tiny, decode_frames=1)
+
+
+def test_init_from_with_another_architecture_than_model_is_an_error(tiny, tmp_path: Path) -> None:
+    out = tmp_path / "first"
+    train(_cfg(tiny, epochs=1), out)
+    root, info = tiny
+    d = tiny_train_config(root, info, epochs=1)
+    d["init_from"] = str(out / "checkpoints" / "last")
+    train(config_from_dict(d), tmp_path / "same")  # the same [model]: fine
+    d["model"] = {**d["model"], "temporal_width": 2 * int(d["model"].get("latent", 32))}
+    with pytest.raises(ConfigError, match="temporal_width"):
+        train(config_from_dict(d), tmp_path / "wider")

@@ -61,6 +61,10 @@ class ScanTalkConfig:
             weights, as the paper).
         temporal: "lstm" (BiLSTM, the paper) | "gru" | "transformer" | "none".
         temporal_layers: layers of the temporal module; temporal_dropout: its dropout.
+        temporal_width: width of the audio embedding and the temporal module; 0 = ``latent`` (the
+            paper and the reference: a BiLSTM with latent/2 units per direction). Any other width adds
+            ``temporal_projection`` (Linear width -> latent) in front of the decoder, so the decoder and
+            its cost are unchanged while the speech path gets more capacity.
         decoder_frame_chunk: frames folded into the channels per decoder pass (speed / memory).
         checkpoint_decoder: recompute decoder chunks in backward (bounds training memory to one chunk).
         fps: default frame rate of :meth:`ScanTalk.predict`.
@@ -80,6 +84,7 @@ class ScanTalkConfig:
     temporal: str = "lstm"
     temporal_layers: int = 3
     temporal_dropout: float = 0.0
+    temporal_width: int = 0
     decoder_frame_chunk: int = 16
     checkpoint_decoder: bool = False
     fps: float = 30.0
@@ -94,8 +99,11 @@ class ScanTalkConfig:
             raise ConfigError(f"ScanTalkConfig.mlp_hidden must hold positive sizes, got {self.mlp_hidden}")
         if self.temporal not in TEMPORAL_KINDS:
             raise ConfigError(f"ScanTalkConfig.temporal {self.temporal!r} is not one of {TEMPORAL_KINDS}")
-        if self.temporal in ("lstm", "gru") and self.latent % 2:
-            raise ConfigError(f"a bidirectional {self.temporal} needs an even latent size, got {self.latent}")
+        tw = self.temporal_width
+        if isinstance(tw, bool) or not isinstance(tw, (int, np.integer)) or tw < 0:
+            raise ConfigError(f"ScanTalkConfig.temporal_width must be 0 (= latent) or a positive integer, got {tw!r}")
+        if self.temporal in ("lstm", "gru") and self.speech_width % 2:
+            raise ConfigError(f"a bidirectional {self.temporal} needs an even width, got {self.speech_width}")
         if self.temporal != "none" and self.temporal_layers < 1:
             raise ConfigError(f"ScanTalkConfig.temporal_layers must be >= 1, got {self.temporal_layers}")
         if not 0.0 <= float(self.temporal_dropout) < 1.0:
@@ -108,6 +116,11 @@ class ScanTalkConfig:
             raise ConfigError(f"ScanTalkConfig.audio must be an AudioEncoderConfig, got {type(self.audio).__name__}")
         if not (isinstance(self.fps, (int, float)) and math.isfinite(self.fps) and self.fps > 0):
             raise ConfigError(f"ScanTalkConfig.fps must be a positive number, got {self.fps!r}")
+
+    @property
+    def speech_width(self) -> int:
+        """The width of the audio embedding and the temporal module (``temporal_width`` or ``latent``)."""
+        return int(self.temporal_width) or self.latent
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-serialisable dict (inverse: :meth:`from_dict`)."""
@@ -175,10 +188,13 @@ class ScanTalk(nn.Module):
         self.encoder = DiffusionNet(cfg.in_channels, cfg.latent, **dn)
         self.decoder = DiffusionNet(2 * cfg.latent, cfg.out_channels, **dn, frame_chunk=cfg.decoder_frame_chunk,
                                     checkpoint_chunks=cfg.checkpoint_decoder)
-        self.audio_embedding = nn.Linear(audio_dim, cfg.latent)
-        temporal = build_temporal(cfg.temporal, cfg.latent, cfg.temporal_layers, dropout=cfg.temporal_dropout)
+        self.audio_embedding = nn.Linear(audio_dim, cfg.speech_width)
+        temporal = build_temporal(cfg.temporal, cfg.speech_width, cfg.temporal_layers, dropout=cfg.temporal_dropout)
         self._temporal_name = "lstm" if cfg.temporal == "lstm" else "temporal"
         self.add_module(self._temporal_name, temporal)
+        # Only with a temporal width other than the latent (never in reference checkpoints).
+        self.temporal_projection = (nn.Linear(cfg.speech_width, cfg.latent) if cfg.speech_width != cfg.latent
+                                    else None)
         # An untrained ScanTalk returns the template exactly (reference: decoder.last_lin starts at zero).
         nn.init.zeros_(self.decoder.last_lin.weight)
         nn.init.zeros_(self.decoder.last_lin.bias)
@@ -271,7 +287,8 @@ class ScanTalk(nn.Module):
             raise ConfigError(
                 f"audio features must be (B, T, {self.audio_embedding.in_features}), got {tuple(features.shape)}"
             )
-        return self.temporal_module(self.audio_embedding(features))
+        latent = self.temporal_module(self.audio_embedding(features))
+        return latent if self.temporal_projection is None else self.temporal_projection(latent)
 
     def decode(self, geometry: torch.Tensor, latent: torch.Tensor, ops: Any) -> torch.Tensor:
         """Displacements: geometry (V, h) and latent (T, h) -> (T, V, out_channels).

@@ -55,6 +55,7 @@ class LiteConfig:
     fps: float
     temporal_layers: int
     decoder_frame_chunk: int
+    temporal_width: int = 0
 
 
 class LiteScanTalk:
@@ -75,6 +76,13 @@ class LiteScanTalk:
         except KeyError as exc:
             raise CheckpointError(f"the checkpoint has no {exc.args[0]}") from None
         self.lstm = LiteBiLSTM(weights, "lstm.", config.temporal_layers)
+        self.projection: tuple[np.ndarray, np.ndarray] | None = None
+        if config.temporal_width not in (0, config.latent):  # ScanTalkConfig.temporal_projection
+            try:
+                self.projection = (np.ascontiguousarray(weights["temporal_projection.weight"].T, dtype=np.float32),
+                                   np.asarray(weights["temporal_projection.bias"], dtype=np.float32))
+            except KeyError as exc:
+                raise CheckpointError(f"the checkpoint has no {exc.args[0]}") from None
         self.audio_encoder = whisper
 
     def prepare_operators(self, ops: Any) -> LiteOperators:
@@ -90,7 +98,10 @@ class LiteScanTalk:
     def encode_audio(self, waveform: np.ndarray, frames: int, workers: int = 1) -> np.ndarray:
         """(N,) float32 speech at 16 kHz -> (T, latent) audio latent for T = ``frames``."""
         feats = interpolate_frames(self.audio_encoder.frame_features(waveform, workers), int(frames))
-        return self.lstm(feats @ self.embed_w + self.embed_b)
+        latent = self.lstm(feats @ self.embed_w + self.embed_b)
+        if self.projection is not None:
+            latent = latent @ self.projection[0] + self.projection[1]
+        return latent
 
     def decode(self, geometry: np.ndarray, latent: np.ndarray, ops: LiteOperators, workers: int = 1) -> np.ndarray:
         """geometry (V, h) and latent (T, h) -> (T, V, 3) displacements (metres)."""
@@ -125,7 +136,8 @@ def _supported(doc: dict[str, Any], directory: Path) -> LiteConfig | None:
         return LiteConfig(latent=int(m["latent"]), n_block=int(m["n_block"]), k_eig=int(m["k_eig"]),
                           operator_method=str(m.get("operator_method", "auto")), eps_mode=str(m.get("eps_mode", "reference")),
                           fps=float(m.get("fps", 30.0)), temporal_layers=int(m.get("temporal_layers", 3)),
-                          decoder_frame_chunk=int(m.get("decoder_frame_chunk", 16)))
+                          decoder_frame_chunk=int(m.get("decoder_frame_chunk", 16)),
+                          temporal_width=int(m.get("temporal_width", 0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{directory / CONFIG_NAME}: invalid model config ({exc})") from None
 
