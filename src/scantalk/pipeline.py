@@ -276,6 +276,8 @@ def animate(
     window_s: float = 20.0,
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
+    context_s: float = 0.0,
+    blend: str = "output",
     progress: Callable[[int, int], None] | None = None,
     threads: int | ThreadPlan | None = None,
     engine: str = "auto",
@@ -299,6 +301,10 @@ def animate(
         window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
         encoder_window_s: the audio encoder's padded window in seconds (None = its full window, 30 s
             for Whisper; see :func:`scantalk.nn.windows.encoder_window`).
+        context_s: seconds of past audio each window's audio encoder also sees (default 0).
+        blend: "output" (default: cross-fade the decoded windows) or "latent" (cross-fade the audio
+            latents and decode each frame once); :class:`scantalk.stream.FaceStream` with the same
+            window, look-ahead (= overlap), encoder window, context and blend gives the same frames.
         progress: called as ``progress(done, total)`` after each window.
         threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`
             (the usable cores minus the current load, so that shared cores are never oversubscribed),
@@ -339,7 +345,8 @@ def animate(
         t_ops = time.perf_counter() - t_ops
         disp, timings = predict_numpy(
             lite, face.template, operators, waveform, fps, window_s=window_s, overlap_s=overlap_s,
-            encoder_window_s=encoder_window_s, workers=plan.frame_workers, progress=progress,
+            encoder_window_s=encoder_window_s, context_s=context_s, blend=blend, workers=plan.frame_workers,
+            progress=progress,
         )
     else:
         from scantalk.nn.inference import predict_displacements
@@ -350,7 +357,8 @@ def animate(
         t_ops = time.perf_counter() - t_ops
         disp, timings = predict_displacements(
             model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
-            window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, progress=progress,
+            window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, context_s=context_s,
+            blend=blend, progress=progress,
         )
     timings["operators_s"] = t_ops
     vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check

@@ -1,18 +1,23 @@
 """Streaming: speech arrives in chunks, animation frames leave with a bounded latency.
 
 The model's temporal module is a BiLSTM (it looks at the future), so a stream runs the same
-overlapping, cross-faded windows as long offline audio (:func:`scantalk.nn.inference.window_plan`):
-windows of ``window_s`` seconds, each sharing ``lookahead_s`` seconds with the next. Window k
-(frames ``[k*H, k*H + W)``, H = W - O) is computed as soon as the audio is known to be long enough
-that window k is neither the last window nor merged with it (``(k + 1) * H + merge_threshold``
-frames), and then frames ``[k*H, (k+1)*H)`` are final: every frame has seen at least ``lookahead_s``
-of future audio, and the output equals the offline windowed result with the same window settings
-(``scantalk.animate(..., window_s=W, overlap_s=O, encoder_window_s=E)``; tested to 1e-5). The audio
-encoder runs on a short padded window (``encoder_window_s``, default 5 s; Whisper's own is 30 s).
+overlapping, cross-faded windows as long offline audio (:func:`scantalk.nn.windows.window_plan`):
+windows of ``window_s`` seconds, each sharing ``lookahead_s`` seconds with the next, each window's
+audio encoder also seeing ``context_s`` seconds of the past. Window k (frames ``[k*H, k*H + W)``,
+H = W - O) is computed as soon as the audio is known to be long enough that window k is neither the
+last window nor merged with it (``(k + 1) * H + merge_threshold`` frames: with a context, one frame
+past the window), and then frames ``[k*H, (k+1)*H)`` are final: every frame has seen at least
+``lookahead_s`` of future audio, and the output equals the offline windowed result with the same
+settings (``scantalk.animate(..., window_s=W, overlap_s=O, encoder_window_s=E, context_s=C,
+blend=B)``; tested to 1e-5). With ``blend="latent"`` (the default) the windows' audio latents are
+cross-faded and each final frame is decoded once, so the hop can be short without decoding any frame
+twice. The audio encoder runs on a short padded window (``encoder_window_s``; Whisper's own is 30 s).
 :meth:`FaceStream.close` computes the last window(s) and flushes the remaining frames.
 
 Latency (audio in -> frame out) of frame t is the wait for its window's audio plus that window's
-compute: between ``O + 4 frames`` and ``H + merge_threshold`` frames of audio, plus compute.
+compute: with a context, between ``O + 1 frame`` and ``H + O + 1 frame`` of audio, plus compute
+(without one, ``O + 4 frames`` to ``H + merge_threshold``). The defaults (0.75 s windows, 0.5 s
+look-ahead) wait at most 0.25 s + 1 frame beyond the look-ahead.
 
 Input: :meth:`FaceStream.feed` takes float chunks at the declared ``sample_rate`` and ``channels``
 ((n,) for mono or (n, channels)); other rates are resampled (soxr, streaming); a chunk whose
@@ -34,28 +39,36 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from scantalk.constants import SAMPLE_RATE
+from scantalk.constants import (
+    SAMPLE_RATE,
+    STREAM_BLEND,
+    STREAM_CONTEXT_S,
+    STREAM_ENCODER_WINDOW_S,
+    STREAM_LOOKAHEAD_S,
+    STREAM_WINDOW_S,
+)
 from scantalk.errors import AudioError, ConfigError
 from scantalk.frames import num_frames
 from scantalk.nn.inference import (
     blend_weights,
+    decode_latent,
+    encode_latent,
     encoder_window,
     merge_threshold,
-    predict_window,
     window_frames,
     window_samples,
 )
+from scantalk.nn.windows import BLENDS, context_frames
 from scantalk.pipeline import PreparedFace, prepare_face, resolve_model
 from scantalk.runtime import apply_threads
 
 __all__ = ["FaceStream", "StreamStats", "file_chunks", "microphone_chunks", "pcm_chunks"]
 
-#: Default stream windows: 1.5 s windows with 0.5 s of look-ahead (1 s hop).
-DEFAULT_WINDOW_S = 1.5
-DEFAULT_LOOKAHEAD_S = 0.5
-#: Default padded window of the audio encoder in a stream (seconds): Whisper's full 30 s window
-#: would cost about 20 times a 1.5 s stream window's worth of attention, every window.
-DEFAULT_ENCODER_WINDOW_S = 5.0
+DEFAULT_WINDOW_S = STREAM_WINDOW_S
+DEFAULT_LOOKAHEAD_S = STREAM_LOOKAHEAD_S
+DEFAULT_CONTEXT_S = STREAM_CONTEXT_S
+DEFAULT_BLEND = STREAM_BLEND
+DEFAULT_ENCODER_WINDOW_S = STREAM_ENCODER_WINDOW_S
 
 
 @dataclass
@@ -80,9 +93,13 @@ class FaceStream:
         model: a loaded model, a checkpoint path, or None for the embedded default.
         fps: output frame rate.
         window_s, lookahead_s: the window and its overlap with the next (seconds); every frame sees
-            at least ``lookahead_s`` of future audio; at most half the window.
+            at least ``lookahead_s`` of future audio; shorter than the window (the hop is the rest).
         encoder_window_s: the audio encoder's padded window (seconds; see
             :func:`scantalk.nn.windows.encoder_window`); None = its full window (Whisper: 30 s).
+        context_s: seconds of past audio each window's audio encoder also sees (not decoded again).
+        blend: "latent" (cross-fade the audio latents; each frame is decoded once, so a small hop costs
+            no extra decoding) or "output" (cross-fade the decoded windows); see
+            :data:`scantalk.nn.windows.BLENDS`.
         sample_rate, channels: what :meth:`feed` receives.
         device, threads: torch device and threads (None = :mod:`scantalk.runtime`'s choice).
         on_frames: called as ``on_frames(first_index, vertices (k, V, 3))`` when frames are final.
@@ -100,6 +117,8 @@ class FaceStream:
         window_s: float = DEFAULT_WINDOW_S,
         lookahead_s: float = DEFAULT_LOOKAHEAD_S,
         encoder_window_s: float | None = DEFAULT_ENCODER_WINDOW_S,
+        context_s: float = DEFAULT_CONTEXT_S,
+        blend: str = DEFAULT_BLEND,
         sample_rate: int = SAMPLE_RATE,
         channels: int = 1,
         device: str = "cpu",
@@ -116,13 +135,17 @@ class FaceStream:
             raise ConfigError(f"sample_rate must be a positive integer (Hz), got {sample_rate!r}")
         if not (isinstance(channels, int) and channels >= 1):
             raise ConfigError(f"channels must be a positive integer, got {channels!r}")
+        if blend not in BLENDS:
+            raise ConfigError(f"blend must be one of {BLENDS}, got {blend!r}")
         self.plan = apply_threads(threads)
         self.fps = float(fps)
         self.window_s, self.lookahead_s = float(window_s), float(lookahead_s)
         self.encoder_window_s = encoder_window_s
         self.win, self.ovl = window_frames(self.fps, self.window_s, self.lookahead_s)
         self.hop = self.win - self.ovl
-        self.threshold = merge_threshold(self.win, self.ovl)
+        self.context_s, self.blend = float(context_s), blend
+        self.context = context_frames(self.fps, self.context_s)
+        self.threshold = merge_threshold(self.win, self.ovl, self.context)
         self.sample_rate, self.channels, self.device = sample_rate, channels, device
         self.on_frames = on_frames
         self.face = mesh if isinstance(mesh, PreparedFace) else prepare_face(mesh, fps=fps, **prepare)
@@ -138,7 +161,9 @@ class FaceStream:
             self._resampler = soxr.ResampleStream(sample_rate, SAMPLE_RATE, 1, dtype="float32")
         self._audio = np.zeros(0, dtype=np.float32)  # 16 kHz mono samples from _sample_base on
         self._sample_base = 0  # samples before this are no longer needed (their windows are done)
-        self._num = np.zeros((0, self.face.template.shape[0], 3), dtype=np.float32)  # weighted sums of pending frames
+        # weighted sums of the pending frames: audio latents (blend "latent") or displacements
+        width = (self.model.config.latent,) if blend == "latent" else (self.face.template.shape[0], 3)
+        self._num = np.zeros((0, *width), dtype=np.float32)
         self._den = np.zeros(0, dtype=np.float32)
         self._base = 0  # index of the first pending frame
         self._next_window = 0  # index k of the next window to compute
@@ -247,11 +272,13 @@ class FaceStream:
 
     def _window(self, a: int, b: int, last: bool) -> np.ndarray:
         t0 = time.perf_counter()
-        s0, s1 = window_samples(a, b, self.fps, self._num_samples())
+        a0 = max(a - self.context, 0)
+        s0, s1 = window_samples(a0, b, self.fps, self._num_samples())
         base = self._sample_base
         with encoder_window(self.model, self.encoder_window_s):
-            disp, _, _ = predict_window(self.model, self.geometry, self.tops, self._audio[s0 - base : s1 - base],
-                                        b - a, self.device)
+            values = encode_latent(self.model, self._audio[s0 - base : s1 - base], b - a0, self.device)[a - a0:]
+            if self.blend == "output":
+                values = decode_latent(self.model, self.geometry, self.tops, values, self.device)
         ramp_in = self.ovl if a > 0 else 0
         ramp_out = 0 if last else self.ovl
         w = blend_weights(b - a, ramp_in, ramp_out)
@@ -262,13 +289,15 @@ class FaceStream:
             self._num = np.concatenate([self._num, np.zeros((extra,) + self._num.shape[1:], np.float32)])
             self._den = np.concatenate([self._den, np.zeros(extra, np.float32)])
         i0 = a - self._base
-        self._num[i0 : i0 + (b - a)] += disp * w[:, None, None]
+        self._num[i0 : i0 + (b - a)] += values * w.reshape(-1, *([1] * (values.ndim - 1)))
         self._den[i0 : i0 + (b - a)] += w
         self._next_window += 1
         done = b if last else a + self.hop  # frames before this receive no more windows
         k = done - self._base
-        ready = self._num[:k] / self._den[:k, None, None]
+        ready = self._num[:k] / self._den[:k].reshape(-1, *([1] * (self._num.ndim - 1)))
         self._num, self._den = self._num[k:], self._den[k:]
+        if self.blend == "latent":  # final latents: decode these frames, once
+            ready = decode_latent(self.model, self.geometry, self.tops, ready, self.device)
         first = self._base
         self._base = done
         vertices = self.face.to_user(ready)
@@ -280,8 +309,9 @@ class FaceStream:
             self.stats.frame_out_time.append(t1)
         if self.keep:
             self.frames.append(vertices)
-        drop = window_samples(done, done, self.fps, self._num_samples())[0] - self._sample_base
-        if drop > 0:  # the next window starts at frame `done`: earlier audio is not needed again
+        # the next window starts at frame `done`, its audio `context` frames earlier: older audio is not needed
+        drop = window_samples(max(done - self.context, 0), done, self.fps, self._num_samples())[0] - self._sample_base
+        if drop > 0:
             self._audio = self._audio[drop:]
             self._sample_base += drop
             self._arrivals = [x for x in self._arrivals if x[0] > self._sample_base] or self._arrivals[-1:]

@@ -79,6 +79,13 @@ def test_the_engine_equals_the_torch_model(whisper_model):
     np.testing.assert_allclose(short, short_ref, rtol=0, atol=1e-4 * scale)
     assert float(np.abs(short - full).max()) > 1e-3 * float(np.abs(full).max())  # a different window indeed
     assert engine.audio_encoder.inference_positions is None  # restored
+    # latent cross-fades with past context: the same windows on both engines
+    kw = {"window_s": 0.8, "overlap_s": 0.5, "context_s": 0.4, "blend": "latent"}
+    lat_ref, t_ref = predict_displacements(model, head.vertices, head.faces, wave, 30.0, operators=ops, **kw)
+    lat, t_lat = lite.predict_displacements(engine, head.vertices, ops, wave, 30.0, workers=2, **kw)
+    np.testing.assert_allclose(lat, lat_ref, rtol=0, atol=1e-4 * scale)
+    assert t_lat["windows"] == t_ref["windows"] > 3  # hops of 0.3 s
+    assert float(np.abs(lat - ref).max()) > 1e-3 * scale  # other windows, another result
 
 
 def test_stages_match_their_torch_counterparts(whisper_model):

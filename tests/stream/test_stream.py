@@ -22,11 +22,13 @@ def prepared(face):  # noqa: F811
 
 @pytest.mark.parametrize("seconds", [0.5, 2.3, 3.05, 4.0])
 @pytest.mark.parametrize("chunk", [160, 1601, 7777])
-def test_stream_equals_offline_windows(prepared, tiny_model_dir, seconds, chunk):  # noqa: F811
+@pytest.mark.parametrize(("blend", "context_s"), [("output", 0.0), ("latent", 0.5)])
+def test_stream_equals_offline_windows(prepared, tiny_model_dir, seconds, chunk, blend, context_s):  # noqa: F811
     """Any chunking gives the offline result of the same window settings (to 1e-5)."""
     wave = voiced_tone(seconds)
-    offline = animate(prepared, (wave, 16000), model=tiny_model_dir, window_s=1.0, overlap_s=0.4)
-    st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4)
+    offline = animate(prepared, (wave, 16000), model=tiny_model_dir, window_s=1.0, overlap_s=0.4, context_s=context_s,
+                      blend=blend)
+    st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4, context_s=context_s, blend=blend)
     pieces = [st.feed(wave[i : i + chunk]) for i in range(0, wave.shape[0], chunk)]
     pieces.append(st.close())
     got = np.concatenate(pieces)
@@ -36,9 +38,27 @@ def test_stream_equals_offline_windows(prepared, tiny_model_dir, seconds, chunk)
     assert len(st.stats.frame_out_time) == got.shape[0]
 
 
+def test_latent_windows_wait_one_frame_past_the_window(prepared, tiny_model_dir):  # noqa: F811
+    """With a context and latent blending, window k is computed one frame after its audio is in; every
+    final frame is decoded once (the decoder sees each frame once)."""
+    st = FaceStream(prepared, tiny_model_dir, window_s=0.75, lookahead_s=0.5, context_s=1.0, blend="latent")
+    calls = []
+    decode = st.model.decode
+    st.model.decode = lambda g, latent, ops: calls.append(latent.shape[0]) or decode(g, latent, ops)
+    wave = voiced_tone(3.0)
+    first = None
+    for i in range(0, wave.shape[0], 160):  # 10 ms chunks
+        if st.feed(wave[i : i + 160]).shape[0] and first is None:
+            first = (i + 160) / 16000.0
+            assert st.vertices().shape[0] == st.hop == 22 - 15  # the first hop
+    st.close()
+    assert first is not None and first <= 0.75 + 1 / 30 + 0.011
+    assert sum(calls) == st.vertices().shape[0] == 90
+
+
 def test_frames_leave_before_the_end(prepared, tiny_model_dir):  # noqa: F811
     """Frames are emitted while audio still arrives: each has at most window + margin of audio pending."""
-    st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4)
+    st = FaceStream(prepared, tiny_model_dir, window_s=1.0, lookahead_s=0.4, context_s=0.0, blend="output")
     wave = voiced_tone(5.0)
     emitted_after = []
     for i in range(0, wave.shape[0], 1600):
@@ -107,5 +127,6 @@ def test_pcm_stream_into_face_stream(prepared, tiny_model_dir):  # noqa: F811
     for c in pcm_chunks(io.BytesIO(pcm.tobytes()), chunk_s=0.05):
         st.feed(c)
     st.close()
-    ref = animate(prepared, (pcm.astype(np.float32) / 32768.0, 16000), model=tiny_model_dir, window_s=1.5, overlap_s=0.5)
+    ref = animate(prepared, (pcm.astype(np.float32) / 32768.0, 16000), model=tiny_model_dir, window_s=0.75,
+                  overlap_s=0.5, context_s=1.0, blend="latent", encoder_window_s=2.0)  # the stream's defaults
     np.testing.assert_allclose(st.vertices(), ref.vertices, atol=1e-5)

@@ -25,9 +25,17 @@ def test_stream_file_and_stdin(tmp_path, face, tiny_model_dir, capsys, monkeypat
                  str(tiny_model_dir), "--no-realtime", "--json", "--raw-out", str(tmp_path / "raw.f32")])
     summary = json.loads(capsys.readouterr().out)
     assert code == 0 and summary["frames"] == 75 and summary["latency_s"]["max"] >= 0
-    ref = animate(mesh, tmp_path / "a.wav", model=tiny_model_dir, window_s=1.5, overlap_s=0.5)
+    # the stream's default windows, given to `scantalk animate`
+    assert main(["animate", str(mesh), str(tmp_path / "a.wav"), "-o", str(tmp_path / "ref.npz"), "--model",
+                 str(tiny_model_dir), "--window", "0.75", "--overlap", "0.5", "--context", "1", "--blend", "latent",
+                 "--encoder-window", "2", "--engine", "torch"]) == 0
+    capsys.readouterr()
+    ref = read_npz(tmp_path / "ref.npz")
     got = read_npz(tmp_path / "s.npz").vertices
     np.testing.assert_allclose(got, ref.vertices, atol=1e-5)
+    other = animate(mesh, tmp_path / "a.wav", model=tiny_model_dir, window_s=0.75, overlap_s=0.5)  # no context, output blend
+    motion = float(np.abs(got - face.vertices[None]).max())
+    assert float(np.abs(other.vertices - got).max()) > 1e-3 * motion  # the flags mattered (float noise: ~1e-7 m)
     raw = np.fromfile(tmp_path / "raw.f32", dtype="<f4").reshape(got.shape)
     np.testing.assert_array_equal(raw, got)
     pcm = np.clip(np.round(wave * 32767), -32768, 32767).astype("<i2").tobytes()

@@ -51,6 +51,11 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a.add_argument("--encoder-window", type=float, default=None, metavar="S",
                    help="padded window of the audio encoder in seconds (default: its own, 30 s for Whisper); "
                         "shorter is faster on short clips and changes the output slightly")
+    a.add_argument("--context", type=float, default=0.0, metavar="S",
+                   help="seconds of past audio each window's audio encoder also sees (default 0)")
+    a.add_argument("--blend", choices=["output", "latent"], default="output",
+                   help="cross-fade the decoded windows (output, default) or the audio latents (latent: each "
+                        "frame decoded once; what `scantalk stream` does by default)")
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
     v.add_argument("--size", type=int, nargs="+", default=None, metavar="PX",
@@ -154,7 +159,7 @@ def _run_batch(args: argparse.Namespace) -> int:
         args.mesh, files, args.output, format=args.format or "npz", overwrite=args.overwrite, model=args.model,
         device=args.device, threads=args.threads, save_options=_save_options(args), on_done=report,
         fps=args.fps, window_s=args.window, overlap_s=args.overlap, encoder_window_s=args.encoder_window,
-        **alignment_options(args),
+        context_s=args.context, blend=args.blend, **alignment_options(args),
     )
     summary = {"written": [str(p) for p in result.written], "failed": result.failed, "audio_s": result.audio_s,
                "wall_s": result.wall_s, "setup_s": result.setup_s}
@@ -211,6 +216,8 @@ def run(args: argparse.Namespace) -> int:
             window_s=args.window,
             overlap_s=args.overlap,
             encoder_window_s=args.encoder_window,
+            context_s=args.context,
+            blend=args.blend,
             engine=args.engine,
             progress=progress,
             threads=args.threads,

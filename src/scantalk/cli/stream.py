@@ -18,6 +18,13 @@ from scantalk.cli.animate import (
     alignment_options,
 )
 from scantalk.errors import ConfigError
+from scantalk.constants import (
+    STREAM_BLEND as DEFAULT_BLEND,
+    STREAM_CONTEXT_S as DEFAULT_CONTEXT_S,
+    STREAM_ENCODER_WINDOW_S as DEFAULT_ENCODER_WINDOW_S,
+    STREAM_LOOKAHEAD_S as DEFAULT_LOOKAHEAD_S,
+    STREAM_WINDOW_S as DEFAULT_WINDOW_S,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -28,8 +35,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
             "Animate a face mesh from speech that arrives while it plays: an audio file read at real-time pace, "
             "raw PCM on stdin (AUDIO = '-', with --rate/--channels/--pcm declaring it), or the default microphone "
             "(--mic, needs the sounddevice package). The model looks --lookahead seconds into the future; frames "
-            "leave with that look-ahead plus the window's wait and compute (printed at the end). The output equals "
-            "`scantalk animate --window W --overlap LOOKAHEAD` on the same audio."
+            "leave with that look-ahead plus the hop (window - look-ahead), one frame and the compute (printed at the "
+            "end). The output equals `scantalk animate --window W --overlap LOOKAHEAD --encoder-window E --context C "
+            "--blend B` on the same audio."
         ),
     )
     p.add_argument("mesh", type=Path, help="face mesh: OBJ, PLY, OFF or STL")
@@ -44,12 +52,19 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None, metavar="N", help="torch/BLAS threads (default: automatic)")
     w = p.add_argument_group("windows")
-    w.add_argument("--window", type=float, default=1.5, help="window in seconds (default 1.5)")
-    w.add_argument("--lookahead", type=float, default=0.5,
-                   help="future audio every frame sees = the windows' overlap, at most half the window (default 0.5)")
-    w.add_argument("--encoder-window", type=float, default=5.0, metavar="S",
-                   help="padded window of the audio encoder in seconds (Whisper's own: 30; default 5: much "
-                        "faster per stream window, a slightly different output)")
+    w.add_argument("--window", type=float, default=DEFAULT_WINDOW_S,
+                   help=f"window in seconds (default {DEFAULT_WINDOW_S:g}); the hop is window - look-ahead")
+    w.add_argument("--lookahead", type=float, default=DEFAULT_LOOKAHEAD_S,
+                   help="future audio every frame sees = the windows' overlap, shorter than the window "
+                        f"(default {DEFAULT_LOOKAHEAD_S:g})")
+    w.add_argument("--context", type=float, default=DEFAULT_CONTEXT_S, metavar="S",
+                   help=f"past audio each window's encoder also sees, in seconds (default {DEFAULT_CONTEXT_S:g})")
+    w.add_argument("--blend", choices=["latent", "output"], default=DEFAULT_BLEND,
+                   help="cross-fade the audio latents and decode each frame once (latent, default) or cross-fade "
+                        "the decoded windows (output)")
+    w.add_argument("--encoder-window", type=float, default=DEFAULT_ENCODER_WINDOW_S, metavar="S",
+                   help="padded window of the audio encoder in seconds, at least window + context (Whisper's own: "
+                        f"30; default {DEFAULT_ENCODER_WINDOW_S:g}: much faster per window, a slightly different output)")
     i = p.add_argument_group("input")
     i.add_argument("--rate", type=int, default=16000, help="stdin PCM / microphone sample rate in Hz (default 16000)")
     i.add_argument("--channels", type=int, default=1, help="stdin PCM / microphone channels (default 1)")
@@ -100,7 +115,7 @@ def run(args: argparse.Namespace) -> int:
 
     stream = FaceStream(
         args.mesh, args.model, fps=args.fps, window_s=args.window, lookahead_s=args.lookahead,
-        encoder_window_s=args.encoder_window, sample_rate=rate,
+        encoder_window_s=args.encoder_window, context_s=args.context, blend=args.blend, sample_rate=rate,
         channels=channels, device=args.device, threads=args.threads, on_frames=emit, keep=args.output is not None,
         **alignment_options(args),
     )
@@ -121,7 +136,7 @@ def run(args: argparse.Namespace) -> int:
     lat = stream.stats.latencies()
     summary = {
         "frames": int(lat.shape[0]), "fps": args.fps, "window_s": args.window, "lookahead_s": args.lookahead,
-        "encoder_window_s": args.encoder_window,
+        "encoder_window_s": args.encoder_window, "context_s": args.context, "blend": args.blend,
         "latency_s": {"mean": float(lat.mean()), "p95": float(np.percentile(lat, 95)), "max": float(lat.max()),
                       # sustained real time: the latency of the last 10 s is no larger than that of the first 10 s
                       "first_10s_mean": float(lat[: int(10 * args.fps)].mean()),

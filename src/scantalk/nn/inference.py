@@ -19,10 +19,11 @@ from scantalk.geometry.operators import SurfaceOperators
 from scantalk.nn.diffusion_net import TorchOperators
 from scantalk.nn.windows import (
     blend_weights,
-    cross_fade_into,
+    context_frames,
     encoder_window,
     merge_threshold,
     model_operators,
+    run_windows,
     window_frames,
     window_plan,
     window_samples,
@@ -32,7 +33,8 @@ __all__ = [
     "blend_weights",
     "encoder_window",
     "merge_threshold",
-    "predict_window",
+    "decode_latent",
+    "encode_latent",
     "window_frames",
     "window_samples",
     "model_operators",
@@ -42,16 +44,17 @@ __all__ = [
 ]
 
 
-def predict_window(model: Any, geometry: torch.Tensor, tops: TorchOperators, waveform: np.ndarray,
-                   frames: int, device: str = "cpu") -> tuple[np.ndarray, float, float]:
-    """One window: (frames, V, 3) float32 model-frame displacements of a waveform slice, and the
-    audio-encoder and decoder seconds. Call under ``torch.inference_mode()``."""
-    ta = time.perf_counter()
+def encode_latent(model: Any, waveform: np.ndarray, frames: int, device: str = "cpu") -> np.ndarray:
+    """(frames, h) float32 audio latent of a (N,) 16 kHz waveform slice. Call under ``torch.inference_mode()``."""
     wav = torch.as_tensor(waveform, dtype=torch.float32, device=device)[None]
-    latent = model.encode_audio(wav, frames)[0]
-    tb = time.perf_counter()
-    disp = model.decode(geometry, latent, tops).float().cpu().numpy()
-    return disp, tb - ta, time.perf_counter() - tb
+    return model.encode_audio(wav, frames)[0].float().cpu().numpy()
+
+
+def decode_latent(model: Any, geometry: torch.Tensor, tops: TorchOperators, latent: np.ndarray,
+                  device: str = "cpu") -> np.ndarray:
+    """(n, V, 3) float32 model-frame displacements of (n, h) audio latents. Call under ``torch.inference_mode()``."""
+    lat = torch.as_tensor(latent, dtype=torch.float32, device=device)
+    return model.decode(geometry, lat, tops).float().cpu().numpy()
 
 
 def predict_displacements(
@@ -66,6 +69,8 @@ def predict_displacements(
     window_s: float = 20.0,
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
+    context_s: float = 0.0,
+    blend: str = "output",
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Model-frame displacements (T, V, 3) float32 for a (V, 3) template in metres.
@@ -80,6 +85,9 @@ def predict_displacements(
         window_s, overlap_s: long audio runs in windows of ``window_s`` seconds whose
             ``overlap_s`` overlaps are cross-faded linearly, so memory is bounded by the window.
         encoder_window_s: the audio encoder's padded window (see :func:`encoder_window`); None = its full one.
+        context_s: seconds of past audio each window's audio encoder also sees.
+        blend: "output" (cross-fade displacements) or "latent" (cross-fade audio latents, decode each
+            frame once); see :data:`scantalk.nn.windows.BLENDS`.
         progress: called as ``progress(done, total)`` after each window.
 
     Returns:
@@ -92,24 +100,16 @@ def predict_displacements(
     ops = operators if operators is not None else model_operators(model, template, faces)
     timings["operators_s"] = time.perf_counter() - t0
     tops = TorchOperators.from_surface(ops, device=device)
-    plan = window_plan(total, fps, window_s, overlap_s)
-    out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
-    weight = np.zeros(total, dtype=np.float32)
+    plan = window_plan(total, fps, window_s, overlap_s, context_s)
     t1 = time.perf_counter()
     tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
     with torch.inference_mode(), encoder_window(model, encoder_window_s):
         geometry = model.encode_mesh(tmpl, tops)
         timings["mesh_encoder_s"] = time.perf_counter() - t1
-        audio_s = decode_s = 0.0
-        for i, (a, b) in enumerate(plan):
-            s0, s1 = window_samples(a, b, fps, waveform.shape[0])
-            disp, enc_s, dec_s = predict_window(model, geometry, tops, waveform[s0:s1], b - a, device)
-            audio_s += enc_s
-            decode_s += dec_s
-            cross_fade_into(out, weight, disp, plan, i)
-            if progress is not None:
-                progress(i + 1, len(plan))
-    out /= weight[:, None, None]
+        out, audio_s, decode_s = run_windows(
+            plan, fps, waveform.shape[0], lambda s0, s1, n: encode_latent(model, waveform[s0:s1], n, device),
+            lambda latent: decode_latent(model, geometry, tops, latent, device),
+            context=context_frames(fps, context_s), blend=blend, progress=progress)
     timings["audio_encoder_s"] = audio_s
     timings["decoder_s"] = decode_s
     timings["windows"] = float(len(plan))

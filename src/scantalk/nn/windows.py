@@ -6,7 +6,8 @@ and streaming (:mod:`scantalk.stream`), so that all of them cut long audio into 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+import time
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any
 
@@ -17,8 +18,14 @@ from scantalk.errors import ConfigError
 from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 
-__all__ = ["POSITIONS_PER_S", "blend_weights", "cross_fade_into", "encoder_window", "merge_threshold", "model_operators",
-           "whisper_window_positions", "window_frames", "window_plan", "window_samples"]
+__all__ = ["BLENDS", "POSITIONS_PER_S", "blend_weights", "context_frames", "cross_fade_into", "encoder_window",
+           "merge_threshold", "model_operators", "run_windows", "whisper_window_positions", "window_frames",
+           "window_plan", "window_samples"]
+
+#: How overlapping windows are cross-faded: "output" blends the decoded displacements (every frame of
+#: an overlap is decoded once per window), "latent" blends the per-frame audio latents and decodes each
+#: frame once (the decoder is per frame, so short windows with small hops cost no extra decoding).
+BLENDS = ("output", "latent")
 
 #: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
 POSITIONS_PER_S = 50
@@ -35,25 +42,42 @@ def model_operators(model: Any, vertices: np.ndarray, faces: np.ndarray | None) 
 
 def window_frames(fps: float, window_s: float, overlap_s: float) -> tuple[int, int]:
     """(window, overlap) in frames for windows of ``window_s`` seconds sharing ``overlap_s`` seconds:
-    the window at least 8 frames, the overlap at most half of it."""
+    the window at least 8 frames, the overlap shorter than it (a hop of at least one frame).
+
+    An overlap above half the window puts a frame in more than two windows; the cross-fade weights
+    (:func:`blend_weights`) are then normalised by their sum. That is how a stream gets a look-ahead
+    longer than its hop (``blend="latent"`` decodes each frame once all the same)."""
     win = max(int(round(window_s * fps)), 8)
-    return win, min(max(int(round(overlap_s * fps)), 0), win // 2)
+    return win, min(max(int(round(overlap_s * fps)), 0), win - 1)
 
 
-def merge_threshold(win: int, ovl: int) -> int:
-    """A last window shorter than this (frames) is merged into the previous one (too short for the encoder)."""
-    return max(ovl + 4, win // 4)
+def context_frames(fps: float, context_s: float) -> int:
+    """Frames of past audio each window's audio encoder also sees (``context_s`` seconds, >= 0)."""
+    if not (np.isfinite(context_s) and context_s >= 0):
+        raise ConfigError(f"the window context must be a non-negative number of seconds, got {context_s}")
+    return int(round(context_s * fps))
 
 
-def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float) -> list[tuple[int, int]]:
+def merge_threshold(win: int, ovl: int, context: int = 0) -> int:
+    """A last window shorter than this (frames) is merged into the previous one (too short for the encoder).
+
+    With past ``context`` frames, every window's audio is long enough, and a last window is always
+    longer than the overlap, so nothing is merged (``ovl + 1``).
+    """
+    return ovl + 1 if context > 0 else max(ovl + 4, win // 4)
+
+
+def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float,
+                context_s: float = 0.0) -> list[tuple[int, int]]:
     """Frame ranges [a, b) of overlapping windows (``window_s`` long, ``overlap_s`` shared, in seconds)
     that cover [0, total_frames).
 
     Window k starts at ``k * (win - ovl)``; a stream can therefore compute window k as soon as it
-    knows the audio lasts at least ``(k + 1) * (win - ovl) + merge_threshold(win, ovl)`` frames
-    (then window k is neither the last one nor merged with it): see :mod:`scantalk.stream`.
+    knows the audio lasts at least ``(k + 1) * (win - ovl) + merge_threshold(win, ovl, context)``
+    frames (then window k is neither the last one nor merged with it): see :mod:`scantalk.stream`.
     """
     win, ovl = window_frames(fps, window_s, overlap_s)
+    context = context_frames(fps, context_s)
     if total_frames <= win:
         return [(0, total_frames)]
     plan = []
@@ -65,7 +89,7 @@ def window_plan(total_frames: int, fps: float, window_s: float, overlap_s: float
             break
         a = b - ovl
     # Avoid a last window too short for the audio encoder: merge it into the previous one.
-    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < merge_threshold(win, ovl):
+    if len(plan) > 1 and plan[-1][1] - plan[-1][0] < merge_threshold(win, ovl, context):
         plan[-2] = (plan[-2][0], total_frames)
         plan.pop()
     return plan
@@ -98,6 +122,63 @@ def cross_fade_into(out: np.ndarray, weight: np.ndarray, values: np.ndarray, pla
     w = blend_weights(b - a, ramp_in, ramp_out)
     out[a:b] += values * w.reshape(-1, *([1] * (values.ndim - 1)))
     weight[a:b] += w
+
+
+def run_windows(
+    plan: list[tuple[int, int]],
+    fps: float,
+    num_samples: int,
+    encode: Callable[[int, int, int], np.ndarray],
+    decode: Callable[[np.ndarray], np.ndarray],
+    *,
+    context: int = 0,
+    blend: str = "output",
+    progress: Callable[[int, int], None] | None = None,
+) -> tuple[np.ndarray, float, float]:
+    """Windowed prediction, whichever engine: (T, V, 3) displacements and the audio and decoder seconds.
+
+    Args:
+        plan: :func:`window_plan` of the clip (T = its last frame).
+        fps: frame rate; num_samples: the clip's samples at 16 kHz.
+        encode: ``encode(s0, s1, frames)`` -> (frames, h) float32 audio latent of samples [s0, s1).
+        decode: (n, h) latents -> (n, V, 3) float32 displacements.
+        context: past frames each window's audio also covers (their latents are dropped).
+        blend: one of :data:`BLENDS`.
+        progress: called as ``progress(done, total)`` after each window.
+    """
+    if blend not in BLENDS:
+        raise ConfigError(f"the window blend must be one of {BLENDS}, got {blend!r}")
+    total = plan[-1][1]
+    out: np.ndarray | None = None
+    latents: np.ndarray | None = None
+    weight = np.zeros(total, dtype=np.float32)
+    audio_s = decode_s = 0.0
+    for i, (a, b) in enumerate(plan):
+        a0 = max(a - context, 0)
+        s0, s1 = window_samples(a0, b, fps, num_samples)
+        ta = time.perf_counter()
+        latent = np.asarray(encode(s0, s1, b - a0), dtype=np.float32)[a - a0:]
+        tb = time.perf_counter()
+        audio_s += tb - ta
+        if blend == "latent":
+            if latents is None:
+                latents = np.zeros((total, latent.shape[1]), dtype=np.float32)
+            cross_fade_into(latents, weight, latent, plan, i)
+        else:
+            disp = decode(latent)
+            decode_s += time.perf_counter() - tb
+            if out is None:
+                out = np.zeros((total, *disp.shape[1:]), dtype=np.float32)
+            cross_fade_into(out, weight, disp, plan, i)
+        if progress is not None:
+            progress(i + 1, len(plan))
+    if blend == "latent":
+        tb = time.perf_counter()
+        out = np.asarray(decode(latents / weight[:, None]), dtype=np.float32)
+        decode_s += time.perf_counter() - tb
+        return out, audio_s, decode_s
+    out /= weight[:, None, None]
+    return out, audio_s, decode_s
 
 
 def whisper_window_positions(num_samples: int, full: int, short: int | None) -> int:

@@ -33,10 +33,10 @@ from scantalk.nn.checkpoint_format import (
 from scantalk.nn.lite.audio import LiteBiLSTM, LiteWhisperEncoder, interpolate_frames
 from scantalk.nn.lite.diffusion_net import LiteDiffusionNet, LiteOperators
 from scantalk.nn.windows import (
-    cross_fade_into,
+    context_frames,
     encoder_window,
+    run_windows,
     window_plan,
-    window_samples,
 )
 
 __all__ = ["LiteConfig", "LiteScanTalk", "load_lite_model", "predict_displacements"]
@@ -187,6 +187,8 @@ def predict_displacements(
     window_s: float = 20.0,
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
+    context_s: float = 0.0,
+    blend: str = "output",
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
@@ -195,8 +197,8 @@ def predict_displacements(
     Args:
         model: the engine; template: (V, 3) neutral mesh in the model frame (metres);
         operators: its ``SurfaceOperators`` (or :class:`LiteOperators`); waveform: (N,) float32 at 16 kHz;
-        fps: frame rate; window_s, overlap_s, encoder_window_s, progress: as the torch path;
-        workers: frame workers of the decoder.
+        fps: frame rate; window_s, overlap_s, encoder_window_s, context_s, blend, progress: as the
+        torch path; workers: frame workers of the decoder.
     """
     wave = np.asarray(waveform, dtype=np.float32)
     if wave.ndim != 1 or wave.shape[0] < MIN_SAMPLES:
@@ -211,22 +213,11 @@ def predict_displacements(
     t1 = time.perf_counter()
     geometry = model.encode_mesh(template, ops)
     timings["mesh_encoder_s"] = time.perf_counter() - t1
-    plan = window_plan(total, fps, window_s, overlap_s)
-    out = np.zeros((total, template.shape[0], 3), dtype=np.float32)
-    weight = np.zeros(total, dtype=np.float32)
-    audio_s = decode_s = 0.0
+    plan = window_plan(total, fps, window_s, overlap_s, context_s)
     with encoder_window(model, encoder_window_s):
-        for i, (a, b) in enumerate(plan):
-            s0, s1 = window_samples(a, b, fps, wave.shape[0])
-            ta = time.perf_counter()
-            latent = model.encode_audio(wave[s0:s1], b - a, workers=workers)
-            tb = time.perf_counter()
-            disp = model.decode(geometry, latent, ops, workers=workers)
-            audio_s += tb - ta
-            decode_s += time.perf_counter() - tb
-            cross_fade_into(out, weight, disp, plan, i)
-            if progress is not None:
-                progress(i + 1, len(plan))
-    out /= weight[:, None, None]
+        out, audio_s, decode_s = run_windows(
+            plan, fps, wave.shape[0], lambda s0, s1, n: model.encode_audio(wave[s0:s1], n, workers=workers),
+            lambda latent: model.decode(geometry, latent, ops, workers=workers),
+            context=context_frames(fps, context_s), blend=blend, progress=progress)
     timings.update(audio_encoder_s=audio_s, decoder_s=decode_s, windows=float(len(plan)))
     return out, timings
