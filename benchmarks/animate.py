@@ -113,7 +113,8 @@ def repeat(name: str, cmds: list[list[str]], env: dict[str, str], cwd: Path, n: 
         row["engine"] = doc.get("runtime", {}).get("engine")
         row["report"] = {k: doc[k] for k in ("timings", "latency_s", "frames", "windows", "audio_s", "wall_s",
                                               "setup_s", "compute_s", "threads", "frame_workers",
-                                              "encoder_window_s") if k in doc}
+                                              "encoder_window_s", "window_s", "lookahead_s", "context_s",
+                                              "blend") if k in doc}
     except (json.JSONDecodeError, TypeError):
         pass
     if audio_s:
@@ -219,9 +220,14 @@ def run_all(args: argparse.Namespace) -> dict[str, Any]:
             rows.append(repeat("batch_20", [cmd], env, work, n_long, audio_s=info["batch_audio_s"]))
         if want("stream_60s"):
             cmd = [*SCANTALK, "stream", str(FLAME), str(work / "60s.wav"), "-o", str(work / "stream.npz"),
-                   "--overwrite", "--json", "--window", str(args.stream_window), "--lookahead", str(args.lookahead)]
+                   "--overwrite", "--json"]
+            if args.stream_window is not None:
+                cmd += ["--window", str(args.stream_window)]
+            if args.lookahead is not None:
+                cmd += ["--lookahead", str(args.lookahead)]
             row = repeat("stream_60s", [cmd], env, work, n_long, audio_s=60.0)
-            row["window_s"], row["lookahead_s"] = args.stream_window, args.lookahead
+            report = row.get("report", {})
+            row["window_s"], row["lookahead_s"] = report.get("window_s"), report.get("lookahead_s")
             rows.append(row)
         if want("threads"):
             for busy in (False, True):
@@ -309,8 +315,15 @@ def _host_line(doc: dict[str, Any]) -> str:
 
 
 def _encoder_window(row: dict[str, Any]) -> str:
-    e = row.get("report", {}).get("encoder_window_s")
-    return f", audio-encoder window {e:g} s" if e else ""
+    """The stream's encoder window, past context and blend, as the run reported them."""
+    rep = row.get("report", {})
+    e = rep.get("encoder_window_s")
+    out = f", audio-encoder window {e:g} s" if e else ""
+    if rep.get("context_s"):
+        out += f", {rep['context_s']:g} s of past context"
+    if rep.get("blend"):
+        out += f", {rep['blend']} cross-fades"
+    return out
 
 
 def _threads(row: dict[str, Any]) -> str:
@@ -411,8 +424,8 @@ def main() -> int:
     ap.add_argument("--merge", type=Path, default=None,
                     help="with --only: replace those cases' rows in this saved JSON (each keeps its own date)")
     ap.add_argument("--only", default=None, help=f"comma-separated cases ({', '.join(LABELS)}; threads = all thread cases)")
-    ap.add_argument("--stream-window", type=float, default=1.5, help="stream window in seconds (default 1.5)")
-    ap.add_argument("--lookahead", type=float, default=0.5, help="stream look-ahead in seconds (default 0.5)")
+    ap.add_argument("--stream-window", type=float, default=None, help="stream window in seconds (default: the CLI's)")
+    ap.add_argument("--lookahead", type=float, default=None, help="stream look-ahead in seconds (default: the CLI's)")
     args = ap.parse_args()
     if args.markdown:
         table = markdown(json.loads(args.markdown.read_text()))

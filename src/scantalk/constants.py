@@ -9,7 +9,7 @@ DEFAULT_FPS = 30.0
 #: Stream windows (``scantalk stream``, :class:`scantalk.stream.FaceStream`): 0.75 s windows with
 #: 0.5 s of look-ahead (a 0.25 s hop), each with 1 s of past audio for the encoder, cross-faded in
 #: the latent space (each frame is decoded once), the audio encoder on a 2 s padded window (it holds
-#: a window and its context; Whisper's own 30 s would cost about 15 times as much, every window).
+#: a window and its context; with Whisper's own 30 s most of each window's compute is padding).
 STREAM_WINDOW_S = 0.75
 STREAM_LOOKAHEAD_S = 0.5
 STREAM_CONTEXT_S = 1.0

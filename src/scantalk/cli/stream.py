@@ -69,7 +69,8 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     i.add_argument("--rate", type=int, default=16000, help="stdin PCM / microphone sample rate in Hz (default 16000)")
     i.add_argument("--channels", type=int, default=1, help="stdin PCM / microphone channels (default 1)")
     i.add_argument("--pcm", choices=["s16le", "f32le"], default="s16le", help="stdin sample format (default s16le)")
-    i.add_argument("--chunk", type=float, default=0.1, help="chunk length in seconds (default 0.1)")
+    i.add_argument("--chunk", type=float, default=0.02,
+                   help="chunk length in seconds (default 0.02: an audio callback's usual size; a frame cannot leave before the chunk that completes its window)")
     i.add_argument("--stall-timeout", type=float, default=5.0,
                    help="seconds without audio after which stdin/microphone input is an error (default 5)")
     i.add_argument("--no-realtime", action="store_true", help="read an AUDIO file as fast as possible")
