@@ -187,8 +187,9 @@ def family(name: str) -> str:
     return parts[0]
 
 
-def procedural(model, data: Path, *, per_family: int = 4, log=print) -> dict:
-    """LVE / MVE / FDD and the lip-gap spread per family on the test splits, with the baselines."""
+def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
+    """LVE / MVE / FDD and the lip-gap spread per family on the test splits, with the baselines
+    (``per_family`` sequences of each family; 0 = all of them)."""
     from scantalk.data.datasets import GenericDataset
     from scantalk.evaluate.metrics import compute_metrics
     from scantalk.geometry.regions import find_lip_and_upper_regions
@@ -202,7 +203,7 @@ def procedural(model, data: Path, *, per_family: int = 4, log=print) -> dict:
         by_fam: dict[str, list[str]] = {}
         for n in names:
             by_fam.setdefault(family(n), []).append(n)
-        chosen = [n for fam in sorted(by_fam) for n in by_fam[fam][:per_family]]
+        chosen = [n for fam in sorted(by_fam) for n in (by_fam[fam][:per_family] if per_family > 0 else by_fam[fam])]
         audio_pool = [ds[index[n]].audio for n in chosen[:8]]
         res: dict = {}
         masks: dict = {}

@@ -284,7 +284,8 @@ def main() -> int:
                     choices=["all", "synth", "lowres", "train", "package", "evaluate", "card"])
     ap.add_argument("--sequences", type=int, default=720, help="procedural sequences to generate")
     ap.add_argument("--max-steps", type=int, default=0, help="stop training after this many steps (0 = the config's epochs)")
-    ap.add_argument("--per-family", type=int, default=1, help="test sequences scored per family")
+    ap.add_argument("--per-family", type=int, default=0,
+                    help="test sequences scored per family (default 0: all of the test split)")
     args = ap.parse_args()
     if not SHARED.exists():
         print(f"needs {SHARED} (the real neutral faces and speech)", file=sys.stderr)

@@ -277,7 +277,7 @@ def animate(
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
     context_s: float = 0.0,
-    blend: str = "output",
+    blend: str = "latent",
     progress: Callable[[int, int], None] | None = None,
     threads: int | ThreadPlan | None = None,
     engine: str = "auto",
@@ -302,8 +302,8 @@ def animate(
         encoder_window_s: the audio encoder's padded window in seconds (None = its full window, 30 s
             for Whisper; see :func:`scantalk.nn.windows.encoder_window`).
         context_s: seconds of past audio each window's audio encoder also sees (default 0).
-        blend: "output" (default: cross-fade the decoded windows) or "latent" (cross-fade the audio
-            latents and decode each frame once); :class:`scantalk.stream.FaceStream` with the same
+        blend: "latent" (default: cross-fade the audio latents and decode each frame once) or "output"
+            (cross-fade the decoded windows); :class:`scantalk.stream.FaceStream` with the same
             window, look-ahead (= overlap), encoder window, context and blend gives the same frames.
         progress: called as ``progress(done, total)`` after each window.
         threads: torch/BLAS threads; None or 0 = the automatic choice of :mod:`scantalk.runtime`

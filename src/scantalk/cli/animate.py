@@ -53,9 +53,9 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "shorter is faster on short clips and changes the output slightly")
     a.add_argument("--context", type=float, default=0.0, metavar="S",
                    help="seconds of past audio each window's audio encoder also sees (default 0)")
-    a.add_argument("--blend", choices=["output", "latent"], default="output",
-                   help="cross-fade the decoded windows (output, default) or the audio latents (latent: each "
-                        "frame decoded once; what `scantalk stream` does by default)")
+    a.add_argument("--blend", choices=["latent", "output"], default="latent",
+                   help="cross-fade the windows' audio latents and decode each frame once (latent, default) or "
+                        "cross-fade the decoded windows (output)")
     v = p.add_argument_group("video (.mp4)")
     v.add_argument("--side-view", action="store_true", help="render a side view beside the front view")
     v.add_argument("--size", type=int, nargs="+", default=None, metavar="PX",

@@ -70,7 +70,7 @@ def predict_displacements(
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
     context_s: float = 0.0,
-    blend: str = "output",
+    blend: str = "latent",
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
     """Model-frame displacements (T, V, 3) float32 for a (V, 3) template in metres.
@@ -86,8 +86,8 @@ def predict_displacements(
             ``overlap_s`` overlaps are cross-faded linearly, so memory is bounded by the window.
         encoder_window_s: the audio encoder's padded window (see :func:`encoder_window`); None = its full one.
         context_s: seconds of past audio each window's audio encoder also sees.
-        blend: "output" (cross-fade displacements) or "latent" (cross-fade audio latents, decode each
-            frame once); see :data:`scantalk.nn.windows.BLENDS`.
+        blend: "latent" (cross-fade the audio latents, decode each frame once; default) or "output"
+            (cross-fade the displacements); see :data:`scantalk.nn.windows.BLENDS`.
         progress: called as ``progress(done, total)`` after each window.
 
     Returns:

@@ -132,7 +132,7 @@ def run_windows(
     decode: Callable[[np.ndarray], np.ndarray],
     *,
     context: int = 0,
-    blend: str = "output",
+    blend: str = "latent",
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, float, float]:
     """Windowed prediction, whichever engine: (T, V, 3) displacements and the audio and decoder seconds.

@@ -188,7 +188,7 @@ def predict_displacements(
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
     context_s: float = 0.0,
-    blend: str = "output",
+    blend: str = "latent",
     workers: int = 1,
     progress: Callable[[int, int], None] | None = None,
 ) -> tuple[np.ndarray, dict[str, float]]:
