@@ -17,14 +17,12 @@ from scantalk.cli.animate import (
     add_alignment_arguments,
     alignment_options,
 )
+from scantalk.constants import STREAM_BLEND as DEFAULT_BLEND
+from scantalk.constants import STREAM_CONTEXT_S as DEFAULT_CONTEXT_S
+from scantalk.constants import STREAM_ENCODER_WINDOW_S as DEFAULT_ENCODER_WINDOW_S
+from scantalk.constants import STREAM_LOOKAHEAD_S as DEFAULT_LOOKAHEAD_S
+from scantalk.constants import STREAM_WINDOW_S as DEFAULT_WINDOW_S
 from scantalk.errors import ConfigError
-from scantalk.constants import (
-    STREAM_BLEND as DEFAULT_BLEND,
-    STREAM_CONTEXT_S as DEFAULT_CONTEXT_S,
-    STREAM_ENCODER_WINDOW_S as DEFAULT_ENCODER_WINDOW_S,
-    STREAM_LOOKAHEAD_S as DEFAULT_LOOKAHEAD_S,
-    STREAM_WINDOW_S as DEFAULT_WINDOW_S,
-)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
