@@ -61,7 +61,7 @@ def stage_lowres(run: Path) -> None:
     print(f"lowres: {len(s['splits']['train'])} training, {len(s['splits']['val'])} validation sequences")
 
 
-PREVIOUS_COMMIT = "1f5fc40"  # the default model before this recipe (warm start, speed comparison)
+PREVIOUS_COMMIT = "95597f5"  # the default model before this recipe (warm start, speed comparison)
 
 
 def previous_model(run: Path) -> Path:
@@ -79,12 +79,12 @@ def previous_model(run: Path) -> Path:
 def _initial_model(run: Path) -> Path:
     """The starting point: the configured architecture filled from the previous default model.
 
-    The previous model had the paper's speech path (audio embedding and BiLSTM at the latent width,
-    32); the configured one is wider (``temporal_width``). :func:`scantalk.train.widen.widen_speech_path`
-    embeds the trained BiLSTM in the wider one, so training starts from the previous model's function
-    with new units to learn (small random weights), and copies the mesh encoder and decoder. The frozen
-    Whisper weights are the installed tiny.en either way, saved with the configured encoder config so
-    that the run's feature cache keys match."""
+    :func:`scantalk.train.widen.widen_speech_path` copies the mesh encoder, the decoder and the
+    speech path; where the configured ``temporal_width`` is wider than the previous model's, it embeds
+    the trained BiLSTM in the wider one (new units with small random weights), so that training starts
+    from the previous model's function; at the same width it is an exact copy. The frozen Whisper
+    weights are the installed tiny.en either way, saved with the configured encoder config so that the
+    run's feature cache keys match."""
     import torch
 
     from scantalk.nn.checkpoint import load_model, save_checkpoint
@@ -182,7 +182,8 @@ def training_summary(run: Path) -> dict:
         "augmented_share": aug / max(len(lowres["splits"]["train"]), 1),
         "train_vertices_min": int(min(verts)), "train_vertices_max": int(max(verts)),
         "lr": cfg.optim.lr, "lr_steps": [list(x) for x in cfg.optim.lr_steps], "decode_frames": cfg.train.decode_frames,
-        "warm_start": f"the previous default model (git {PREVIOUS_COMMIT}), its BiLSTM embedded in the wider one",
+        "warm_start": f"the previous default model (git {PREVIOUS_COMMIT})" + (
+            ", its BiLSTM embedded in the wider one" if cfg.model.get("temporal_width") else ", same architecture"),
         "loss": {k: getattr(cfg.loss, k) for k in ("mse", "lip", "velocity", "lip_gap", "still", "still_peak")},
         "best_step": best_step,
         "best_metric": str(best_meta.get("best_metric_name", cfg.train.best_metric)),
