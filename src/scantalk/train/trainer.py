@@ -42,7 +42,7 @@ import logging
 import math
 import shutil
 import time
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Sequence
 from contextlib import nullcontext
 from dataclasses import dataclass
 from pathlib import Path
@@ -87,8 +87,9 @@ from scantalk.train.state import (
     write_checkpoint,
 )
 from scantalk.train.step import StepModule, seed_everything, select_device, step_seed
+from scantalk.train.widen import check_init_architecture
 
-__all__ = ["Trainer", "TrainResult", "SplitData", "train", "select_device", "seed_everything", "StepModule", "state_dict_sha256"]
+__all__ = ["SplitData", "StepModule", "TrainResult", "Trainer", "seed_everything", "select_device", "state_dict_sha256", "train"]
 
 log = logging.getLogger(__name__)
 
@@ -133,28 +134,6 @@ class _StopTraining(Exception):
 
 # ----------------------------------------------------------------------------------------------
 # the trainer
-
-
-def _differences(wanted: Mapping[str, Any], have: Mapping[str, Any], prefix: str = "") -> list[str]:
-    """The keys of ``wanted`` whose value ``have`` does not share (nested dicts compared key by key)."""
-    out = []
-    for k, v in wanted.items():
-        got = have.get(k)
-        if isinstance(v, Mapping) and isinstance(got, Mapping):
-            out += _differences(v, got, f"{prefix}{k}.")
-        elif (list(v) if isinstance(v, (list, tuple)) else v) != (list(got) if isinstance(got, (list, tuple)) else got):
-            out.append(f"{prefix}{k} = {v!r} (init_from has {got!r})")
-    return out
-
-
-def _check_init_architecture(init_from: str, wanted: Mapping[str, Any], have: Mapping[str, Any]) -> None:
-    """``init_from`` fixes the architecture: a [model] section that says otherwise would be ignored
-    silently, so it is an error (run-time settings such as the decoder's frame chunk may differ)."""
-    runtime = {"decoder_frame_chunk", "checkpoint_decoder"}
-    diff = _differences({k: v for k, v in wanted.items() if k not in runtime}, have)
-    if diff:
-        raise ConfigError(f"init_from {init_from} has another architecture than [model]: {'; '.join(diff)}. "
-                          "Widen it first (scantalk.train.widen) or drop the differing [model] keys")
 
 
 class Trainer:
@@ -210,17 +189,13 @@ class Trainer:
         return self.out_dir / "checkpoints"
 
     def _build_model(self) -> torch.nn.Module:
-        if self.cfg.init_from:
-            model = load_model(self.cfg.init_from)
-            _check_init_architecture(self.cfg.init_from, dict(self.cfg.model), model.config.to_dict())
-        else:
+        if not self.cfg.init_from:
             try:
-                mcfg = ScanTalkConfig.from_dict(dict(self.cfg.model)) if hasattr(ScanTalkConfig, "from_dict") else ScanTalkConfig(**self.cfg.model)
-            except (TypeError, ValueError) as exc:
-                if isinstance(exc, ScanTalkError):
-                    raise ConfigError(f"[model]: {exc}") from exc
-                raise ConfigError(f"[model]: invalid ScanTalkConfig arguments: {exc}") from exc
-            model = ScanTalk(mcfg)
+                return ScanTalk(ScanTalkConfig.from_dict(dict(self.cfg.model)))
+            except ScanTalkError as exc:
+                raise ConfigError(f"[model]: {exc}") from exc
+        model = load_model(self.cfg.init_from)
+        check_init_architecture(self.cfg.init_from, dict(self.cfg.model), model.config.to_dict())
         return model
 
     def _audio_encoder(self, model: torch.nn.Module) -> torch.nn.Module:

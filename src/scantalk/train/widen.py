@@ -1,4 +1,4 @@
-"""Warm start into a wider speech path: a trained ScanTalk's BiLSTM embedded in a wider one.
+"""Warm starts: a trained ScanTalk's BiLSTM embedded in a wider one, and the init_from architecture check.
 
 :func:`widen_speech_path` copies a trained model into one whose audio embedding and BiLSTM are wider
 (``ScanTalkConfig.temporal_width``) so that the wider model starts from (nearly) the trained model's
@@ -15,12 +15,15 @@ With ``noise_std = 0`` the wider model computes exactly the trained model's late
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from typing import Any
+
 import torch
 
 from scantalk.errors import ConfigError
 from scantalk.nn.scantalk import ScanTalk
 
-__all__ = ["widen_speech_path"]
+__all__ = ["check_init_architecture", "widen_speech_path"]
 
 
 def _gate_rows(hidden_old: int, hidden_new: int) -> torch.Tensor:
@@ -105,3 +108,25 @@ def widen_speech_path(source: ScanTalk, target: ScanTalk, *, noise_std: float = 
             proj.weight[:, out_cols] = src_proj.weight
             proj.bias.copy_(src_proj.bias)
     return target
+
+
+def _differences(wanted: Mapping[str, Any], have: Mapping[str, Any], prefix: str = "") -> list[str]:
+    """The keys of ``wanted`` whose value ``have`` does not share (nested dicts compared key by key)."""
+    out = []
+    for k, v in wanted.items():
+        got = have.get(k)
+        if isinstance(v, Mapping) and isinstance(got, Mapping):
+            out += _differences(v, got, f"{prefix}{k}.")
+        elif (list(v) if isinstance(v, (list, tuple)) else v) != (list(got) if isinstance(got, (list, tuple)) else got):
+            out.append(f"{prefix}{k} = {v!r} (init_from has {got!r})")
+    return out
+
+
+def check_init_architecture(init_from: str, wanted: Mapping[str, Any], have: Mapping[str, Any]) -> None:
+    """``init_from`` fixes the architecture: a [model] section that says otherwise would be ignored
+    silently, so it is an error (run-time settings such as the decoder's frame chunk may differ)."""
+    runtime = {"decoder_frame_chunk", "checkpoint_decoder"}
+    diff = _differences({k: v for k, v in wanted.items() if k not in runtime}, have)
+    if diff:
+        raise ConfigError(f"init_from {init_from} has another architecture than [model]: {'; '.join(diff)}. "
+                          "Widen it first (scantalk.train.widen) or drop the differing [model] keys")
