@@ -1,6 +1,7 @@
 """How much real faces differ in size: the limit of sizing a face of unknown units from geometry alone.
 
-    python benchmarks/face_size.py [--json benchmarks/results/face_size.json]
+    python benchmarks/face_size.py [--json benchmarks/results/face_size.json] [--update-readme]
+    python benchmarks/face_size.py --from-json benchmarks/results/face_size.json --update-readme
 
 A mesh in arbitrary units (the pose benchmark's factor 10^U(-1, 1) cases) can only be sized by
 assuming a typical face. This measures, on every mesh of the pose benchmark whose units are known
@@ -27,6 +28,8 @@ import align  # noqa: E402  (the pose benchmark's mesh list and loader)
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 0.10
+README_BEGIN, README_END = "<!-- face-size:begin -->", "<!-- face-size:end -->"
+ALIGN_JSON = ROOT / "benchmarks" / "results" / "align.json"
 
 
 def measure() -> dict:
@@ -73,22 +76,49 @@ def table(doc: dict) -> str:
         lines.append(f"| {key} | {c['meshes']} | {c['median']:.3g} | {c['min']:.3g} - {c['max']:.3g} | "
                      f"{100 * c['cv']:.1f} % | {100 * c['within_10pct_of_median']:.0f} % |")
     fit = doc["cues"]["fit_scale"]
-    lines += ["", f"Fitted scale within 10 % of the true one: {100 * fit['within_10pct_of_truth']:.0f} % of the meshes."]
+    best = max(c["within_10pct_of_median"] for c in doc["cues"].values())
+    lines += ["", f"The fitted scale is within 10 % of the true one on {100 * fit['within_10pct_of_truth']:.0f} % of the "
+              f"meshes; the best single cue is within 10 % of the typical face on {100 * best:.0f} %."]
+    if ALIGN_JSON.is_file():  # what that means for the pose benchmark's arbitrary-scale cases
+        cases = [c for m in json.loads(ALIGN_JSON.read_text())["meshes"] for c in m["cases"]]
+        share = sum(c["kind"] == "x" for c in cases) / len(cases)
+        cap = (1 - share) + share * best
+        lines[-1] += (f" Arbitrary scales are {100 * share:.0f} % of the pose benchmark's cases, so sizing faces like "
+                      f"the typical face by any one of these cues caps its within-bounds share near {100 * cap:.0f} % even with every rotation "
+                      f"and unit right (target 95 %).")
     return "\n".join(lines)
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "face_size.json")
+    ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
+    ap.add_argument("--update-readme", action="store_true", help="write the table between the README's markers")
     args = ap.parse_args()
-    if not align.MESHES.is_dir():
-        print(f"skipped: {align.MESHES} not found (set SCANTALK_SHARED)")
-        return 0
-    doc = measure()
-    from scantalk.atomic import atomic_write_text
+    if args.from_json:
+        doc = json.loads(args.from_json.read_text())
+    else:
+        if not align.MESHES.is_dir():
+            print(f"skipped: {align.MESHES} not found (set SCANTALK_SHARED)")
+            return 0
+        doc = measure()
+        from scantalk.atomic import atomic_write_text
 
-    atomic_write_text(args.json, json.dumps(doc, indent=1))
-    print(table(doc))
+        atomic_write_text(args.json, json.dumps(doc, indent=1))
+    text = table(doc)
+    print(text)
+    if args.update_readme:
+        readme = ROOT / "README.md"
+        body = readme.read_text()
+        if README_BEGIN not in body or README_END not in body:
+            print(f"README.md has no {README_BEGIN} markers", file=sys.stderr)
+            return 1
+        head, rest = body.split(README_BEGIN, 1)
+        _, tail = rest.split(README_END, 1)
+        note = ("_How much the faces of the pose benchmark differ in size, measured by `python benchmarks/face_size.py` "
+                "into `benchmarks/results/face_size.json`: the limit of sizing a face of unknown units from its "
+                "geometry._")
+        readme.write_text(f"{head}{README_BEGIN}\n{note}\n\n{text}\n{README_END}{tail}")
     return 0
 
 
