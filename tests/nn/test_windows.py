@@ -44,6 +44,9 @@ def test_both_blends_reproduce_a_window_independent_latent(window_s, overlap_s, 
         np.testing.assert_allclose(out[:, 0, 0], np.tanh(_truth(np.arange(total))[:, 0]), atol=1e-6)
         assert [n for _, _, n in seen] == [b - max(a - context, 0) for a, b in plan]  # context frames encoded
         assert sum(calls) == (total if blend == "latent" else sum(b - a for a, b in plan))
+        if blend == "latent":  # decoded window by window, up to where the next window starts
+            assert calls == [e - s for s, e in zip([0] + [p[0] for p in plan[1:]], [p[0] for p in plan[1:]] + [total])
+                             if e > s]
 
 
 def test_overlaps_longer_than_half_the_window_are_allowed_but_not_the_whole_window():

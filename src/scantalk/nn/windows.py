@@ -143,7 +143,8 @@ def run_windows(
         encode: ``encode(s0, s1, frames)`` -> (frames, h) float32 audio latent of samples [s0, s1).
         decode: (n, h) latents -> (n, V, 3) float32 displacements.
         context: past frames each window's audio also covers (their latents are dropped).
-        blend: one of :data:`BLENDS`.
+        blend: one of :data:`BLENDS`; with "latent" the frames that no later window reaches are
+            decoded after each window (each frame once, in order).
         progress: called as ``progress(done, total)`` after each window.
     """
     if blend not in BLENDS:
@@ -153,6 +154,7 @@ def run_windows(
     latents: np.ndarray | None = None
     weight = np.zeros(total, dtype=np.float32)
     audio_s = decode_s = 0.0
+    done = 0  # latent blend: frames before this are decoded
     for i, (a, b) in enumerate(plan):
         a0 = max(a - context, 0)
         s0, s1 = window_samples(a0, b, fps, num_samples)
@@ -164,6 +166,15 @@ def run_windows(
             if latents is None:
                 latents = np.zeros((total, latent.shape[1]), dtype=np.float32)
             cross_fade_into(latents, weight, latent, plan, i)
+            final = plan[i + 1][0] if i + 1 < len(plan) else total  # no later window reaches these frames
+            if final > done:  # decode them now: the progress follows the decoding, as a stream does
+                tc = time.perf_counter()
+                disp = np.asarray(decode(latents[done:final] / weight[done:final, None]), dtype=np.float32)
+                decode_s += time.perf_counter() - tc
+                if out is None:
+                    out = np.zeros((total, *disp.shape[1:]), dtype=np.float32)
+                out[done:final] = disp
+                done = final
         else:
             disp = decode(latent)
             decode_s += time.perf_counter() - tb
@@ -172,12 +183,8 @@ def run_windows(
             cross_fade_into(out, weight, disp, plan, i)
         if progress is not None:
             progress(i + 1, len(plan))
-    if blend == "latent":
-        tb = time.perf_counter()
-        out = np.asarray(decode(latents / weight[:, None]), dtype=np.float32)
-        decode_s += time.perf_counter() - tb
-        return out, audio_s, decode_s
-    out /= weight[:, None, None]
+    if blend == "output":
+        out /= weight[:, None, None]
     return out, audio_s, decode_s
 
 
