@@ -6,8 +6,12 @@ SAMPLE_RATE = 16_000
 MIN_SAMPLES = 400
 #: The default output frame rate (frames per second) of ``scantalk animate``.
 DEFAULT_FPS = 30.0
+#: Inference engines of ``scantalk.animate`` (``scantalk.pipeline.numpy_engine`` says which runs).
+ENGINES = ("auto", "torch", "numpy")
+#: How overlapping audio windows are cross-faded (``scantalk.nn.windows.run_windows``).
+WINDOW_BLENDS = ("latent", "output")
 #: Stream windows (``scantalk stream``, :class:`scantalk.stream.FaceStream`): 0.75 s windows with
-#: 0.5 s of look-ahead (a 0.25 s hop), each with 1 s of past audio for the encoder, cross-faded in
+#: 0.5 s of look-ahead (a 7-frame hop at 30 fps), each with 1 s of past audio for the encoder, cross-faded in
 #: the latent space (each frame is decoded once), the audio encoder on a 2 s padded window (it holds
 #: a window and its context; with Whisper's own 30 s most of each window's compute is padding).
 STREAM_WINDOW_S = 0.75

@@ -23,7 +23,7 @@ import numpy as np
 
 from scantalk.animation import Animation
 from scantalk.assets import default_model_path
-from scantalk.constants import SAMPLE_RATE
+from scantalk.constants import ENGINES, SAMPLE_RATE
 from scantalk.cost import estimate_cost
 from scantalk.data.audio import load_audio, load_audio_array
 from scantalk.data.tts import Voice, synthesize
@@ -213,7 +213,6 @@ def prepare_face(
 #: torch. The break-even of the two lines measured by ``benchmarks/animate.py`` (the 5 s and 60 s
 #: FLAME jobs on both engines) and the 47k-vertex scan (torch faster) is about 3 million.
 NUMPY_ENGINE_MAX_VERTEX_FRAMES = 3_000_000
-ENGINES = ("auto", "torch", "numpy")
 
 
 def numpy_engine(model: Any, device: str, engine: str, vertex_frames: int) -> Any:
@@ -337,17 +336,16 @@ def animate(
         report["warnings"].append("silent audio: the face will stay (almost) neutral")
         log.warning(report["warnings"][-1])
     report["runtime"]["engine"] = "numpy" if lite is not None else "torch"
+    windows = dict(window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, context_s=context_s,
+                   blend=blend, progress=progress)
     if lite is not None:
         from scantalk.nn.lite import predict_displacements as predict_numpy
 
         t_ops = time.perf_counter()
         operators = face.model_operators(lite)
         t_ops = time.perf_counter() - t_ops
-        disp, timings = predict_numpy(
-            lite, face.template, operators, waveform, fps, window_s=window_s, overlap_s=overlap_s,
-            encoder_window_s=encoder_window_s, context_s=context_s, blend=blend, workers=plan.frame_workers,
-            progress=progress,
-        )
+        disp, timings = predict_numpy(lite, face.template, operators, waveform, fps, workers=plan.frame_workers,
+                                      **windows)
     else:
         from scantalk.nn.inference import predict_displacements
 
@@ -355,11 +353,8 @@ def animate(
         t_ops = time.perf_counter()
         operators = face.model_operators(model)
         t_ops = time.perf_counter() - t_ops
-        disp, timings = predict_displacements(
-            model, face.template, face.work.faces, waveform, fps, operators=operators, device=device,
-            window_s=window_s, overlap_s=overlap_s, encoder_window_s=encoder_window_s, context_s=context_s,
-            blend=blend, progress=progress,
-        )
+        disp, timings = predict_displacements(model, face.template, face.work.faces, waveform, fps,
+                                              operators=operators, device=device, **windows)
     timings["operators_s"] = t_ops
     vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check
     timings["total_s"] = time.perf_counter() - t_start

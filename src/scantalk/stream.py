@@ -17,7 +17,7 @@ twice. The audio encoder runs on a short padded window (``encoder_window_s``; Wh
 Latency (audio in -> frame out) of frame t is the wait for its window's audio plus that window's
 compute: with a context, between ``O + 1 frame`` and ``H + O + 1 frame`` of audio, plus compute
 (without one, ``O + 4 frames`` to ``H + merge_threshold``). The defaults (0.75 s windows, 0.5 s
-look-ahead) wait at most 0.25 s + 1 frame beyond the look-ahead.
+look-ahead: a 7-frame hop at 30 fps) wait at most one hop + 1 frame beyond the look-ahead.
 
 Input: :meth:`FaceStream.feed` takes float chunks at the declared ``sample_rate`` and ``channels``
 ((n,) for mono or (n, channels)); other rates are resampled (soxr, streaming); a chunk whose
@@ -46,6 +46,7 @@ from scantalk.constants import (
     STREAM_ENCODER_WINDOW_S,
     STREAM_LOOKAHEAD_S,
     STREAM_WINDOW_S,
+    WINDOW_BLENDS,
 )
 from scantalk.errors import AudioError, ConfigError
 from scantalk.frames import num_frames
@@ -58,17 +59,12 @@ from scantalk.nn.inference import (
     window_frames,
     window_samples,
 )
-from scantalk.nn.windows import BLENDS, context_frames
+from scantalk.nn.windows import context_frames
 from scantalk.pipeline import PreparedFace, prepare_face, resolve_model
 from scantalk.runtime import apply_threads
 
 __all__ = ["FaceStream", "StreamStats", "file_chunks", "microphone_chunks", "pcm_chunks"]
 
-DEFAULT_WINDOW_S = STREAM_WINDOW_S
-DEFAULT_LOOKAHEAD_S = STREAM_LOOKAHEAD_S
-DEFAULT_CONTEXT_S = STREAM_CONTEXT_S
-DEFAULT_BLEND = STREAM_BLEND
-DEFAULT_ENCODER_WINDOW_S = STREAM_ENCODER_WINDOW_S
 
 
 @dataclass
@@ -99,7 +95,7 @@ class FaceStream:
         context_s: seconds of past audio each window's audio encoder also sees (not decoded again).
         blend: "latent" (cross-fade the audio latents; each frame is decoded once, so a small hop costs
             no extra decoding) or "output" (cross-fade the decoded windows); see
-            :data:`scantalk.nn.windows.BLENDS`.
+            :data:`scantalk.constants.WINDOW_BLENDS`.
         sample_rate, channels: what :meth:`feed` receives.
         device, threads: torch device and threads (None = :mod:`scantalk.runtime`'s choice).
         on_frames: called as ``on_frames(first_index, vertices (k, V, 3))`` when frames are final.
@@ -114,11 +110,11 @@ class FaceStream:
         model: Any = None,
         *,
         fps: float = 30.0,
-        window_s: float = DEFAULT_WINDOW_S,
-        lookahead_s: float = DEFAULT_LOOKAHEAD_S,
-        encoder_window_s: float | None = DEFAULT_ENCODER_WINDOW_S,
-        context_s: float = DEFAULT_CONTEXT_S,
-        blend: str = DEFAULT_BLEND,
+        window_s: float = STREAM_WINDOW_S,
+        lookahead_s: float = STREAM_LOOKAHEAD_S,
+        encoder_window_s: float | None = STREAM_ENCODER_WINDOW_S,
+        context_s: float = STREAM_CONTEXT_S,
+        blend: str = STREAM_BLEND,
         sample_rate: int = SAMPLE_RATE,
         channels: int = 1,
         device: str = "cpu",
@@ -135,8 +131,8 @@ class FaceStream:
             raise ConfigError(f"sample_rate must be a positive integer (Hz), got {sample_rate!r}")
         if not (isinstance(channels, int) and channels >= 1):
             raise ConfigError(f"channels must be a positive integer, got {channels!r}")
-        if blend not in BLENDS:
-            raise ConfigError(f"blend must be one of {BLENDS}, got {blend!r}")
+        if blend not in WINDOW_BLENDS:
+            raise ConfigError(f"blend must be one of {WINDOW_BLENDS}, got {blend!r}")
         self.plan = apply_threads(threads)
         self.fps = float(fps)
         self.window_s, self.lookahead_s = float(window_s), float(lookahead_s)

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 
+from scantalk.constants import ENGINES, WINDOW_BLENDS
 from scantalk.errors import ConfigError, ExportError
 
 
@@ -44,7 +45,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     a = p.add_argument_group("audio windows")
     a.add_argument("--window", type=float, default=20.0, help="audio window in seconds (default 20)")
     a.add_argument("--overlap", type=float, default=1.0, help="cross-faded overlap in seconds (default 1)")
-    a.add_argument("--engine", choices=["auto", "torch", "numpy"], default="auto",
+    a.add_argument("--engine", choices=ENGINES, default="auto",
                    help="inference engine: numpy (no torch import: seconds faster to start; the default model on "
                         "the CPU), torch (every model, GPUs), auto (numpy for the default model on jobs of up to "
                         "3 million vertices x frames, torch beyond; default)")
@@ -53,7 +54,7 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
                         "shorter is faster on short clips and changes the output slightly")
     a.add_argument("--context", type=float, default=0.0, metavar="S",
                    help="seconds of past audio each window's audio encoder also sees (default 0)")
-    a.add_argument("--blend", choices=["latent", "output"], default="latent",
+    a.add_argument("--blend", choices=WINDOW_BLENDS, default="latent",
                    help="cross-fade the windows' audio latents and decode each frame once (latent, default) or "
                         "cross-fade the decoded windows (output)")
     v = p.add_argument_group("video (.mp4)")

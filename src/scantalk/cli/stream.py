@@ -17,11 +17,14 @@ from scantalk.cli.animate import (
     add_alignment_arguments,
     alignment_options,
 )
-from scantalk.constants import STREAM_BLEND as DEFAULT_BLEND
-from scantalk.constants import STREAM_CONTEXT_S as DEFAULT_CONTEXT_S
-from scantalk.constants import STREAM_ENCODER_WINDOW_S as DEFAULT_ENCODER_WINDOW_S
-from scantalk.constants import STREAM_LOOKAHEAD_S as DEFAULT_LOOKAHEAD_S
-from scantalk.constants import STREAM_WINDOW_S as DEFAULT_WINDOW_S
+from scantalk.constants import (
+    STREAM_BLEND,
+    STREAM_CONTEXT_S,
+    STREAM_ENCODER_WINDOW_S,
+    STREAM_LOOKAHEAD_S,
+    STREAM_WINDOW_S,
+    WINDOW_BLENDS,
+)
 from scantalk.errors import ConfigError
 
 
@@ -50,19 +53,19 @@ def add_parser(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--device", default="cpu", help="torch device (default cpu)")
     p.add_argument("--threads", type=int, default=None, metavar="N", help="torch/BLAS threads (default: automatic)")
     w = p.add_argument_group("windows")
-    w.add_argument("--window", type=float, default=DEFAULT_WINDOW_S,
-                   help=f"window in seconds (default {DEFAULT_WINDOW_S:g}); the hop is window - look-ahead")
-    w.add_argument("--lookahead", type=float, default=DEFAULT_LOOKAHEAD_S,
+    w.add_argument("--window", type=float, default=STREAM_WINDOW_S,
+                   help=f"window in seconds (default {STREAM_WINDOW_S:g}); the hop is window - look-ahead")
+    w.add_argument("--lookahead", type=float, default=STREAM_LOOKAHEAD_S,
                    help="future audio every frame sees = the windows' overlap, shorter than the window "
-                        f"(default {DEFAULT_LOOKAHEAD_S:g})")
-    w.add_argument("--context", type=float, default=DEFAULT_CONTEXT_S, metavar="S",
-                   help=f"past audio each window's encoder also sees, in seconds (default {DEFAULT_CONTEXT_S:g})")
-    w.add_argument("--blend", choices=["latent", "output"], default=DEFAULT_BLEND,
+                        f"(default {STREAM_LOOKAHEAD_S:g})")
+    w.add_argument("--context", type=float, default=STREAM_CONTEXT_S, metavar="S",
+                   help=f"past audio each window's encoder also sees, in seconds (default {STREAM_CONTEXT_S:g})")
+    w.add_argument("--blend", choices=WINDOW_BLENDS, default=STREAM_BLEND,
                    help="cross-fade the audio latents and decode each frame once (latent, default) or cross-fade "
                         "the decoded windows (output)")
-    w.add_argument("--encoder-window", type=float, default=DEFAULT_ENCODER_WINDOW_S, metavar="S",
+    w.add_argument("--encoder-window", type=float, default=STREAM_ENCODER_WINDOW_S, metavar="S",
                    help="padded window of the audio encoder in seconds, at least window + context (Whisper's own: "
-                        f"30; default {DEFAULT_ENCODER_WINDOW_S:g}: much faster per window, a slightly different output)")
+                        f"30; default {STREAM_ENCODER_WINDOW_S:g}: much faster per window, a slightly different output)")
     i = p.add_argument_group("input")
     i.add_argument("--rate", type=int, default=16000, help="stdin PCM / microphone sample rate in Hz (default 16000)")
     i.add_argument("--channels", type=int, default=1, help="stdin PCM / microphone channels (default 1)")

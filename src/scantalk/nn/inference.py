@@ -87,7 +87,7 @@ def predict_displacements(
         encoder_window_s: the audio encoder's padded window (see :func:`encoder_window`); None = its full one.
         context_s: seconds of past audio each window's audio encoder also sees.
         blend: "latent" (cross-fade the audio latents, decode each frame once; default) or "output"
-            (cross-fade the displacements); see :data:`scantalk.nn.windows.BLENDS`.
+            (cross-fade the displacements); see :data:`scantalk.constants.WINDOW_BLENDS`.
         progress: called as ``progress(done, total)`` after each window.
 
     Returns:

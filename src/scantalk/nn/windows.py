@@ -13,19 +13,14 @@ from typing import Any
 
 import numpy as np
 
-from scantalk.constants import SAMPLE_RATE
+from scantalk.constants import SAMPLE_RATE, WINDOW_BLENDS
 from scantalk.errors import ConfigError
 from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 
-__all__ = ["BLENDS", "POSITIONS_PER_S", "blend_weights", "context_frames", "cross_fade_into", "encoder_window",
+__all__ = ["POSITIONS_PER_S", "blend_weights", "context_frames", "cross_fade_into", "encoder_window",
            "merge_threshold", "model_operators", "run_windows", "whisper_window_positions", "window_frames",
            "window_plan", "window_samples"]
-
-#: How overlapping windows are cross-faded: "output" blends the decoded displacements (every frame of
-#: an overlap is decoded once per window), "latent" blends the per-frame audio latents and decodes each
-#: frame once (the decoder is per frame, so short windows with small hops cost no extra decoding).
-BLENDS = ("output", "latent")
 
 #: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
 POSITIONS_PER_S = 50
@@ -143,18 +138,29 @@ def run_windows(
         encode: ``encode(s0, s1, frames)`` -> (frames, h) float32 audio latent of samples [s0, s1).
         decode: (n, h) latents -> (n, V, 3) float32 displacements.
         context: past frames each window's audio also covers (their latents are dropped).
-        blend: one of :data:`BLENDS`; with "latent" the frames that no later window reaches are
+        blend: one of :data:`scantalk.constants.WINDOW_BLENDS`: "latent" blends the per-frame audio
+            latents and decodes each frame once, "output" blends the decoded displacements; with "latent" the frames that no later window reaches are
             decoded after each window (each frame once, in order).
         progress: called as ``progress(done, total)`` after each window.
     """
-    if blend not in BLENDS:
-        raise ConfigError(f"the window blend must be one of {BLENDS}, got {blend!r}")
+    if blend not in WINDOW_BLENDS:
+        raise ConfigError(f"the window blend must be one of {WINDOW_BLENDS}, got {blend!r}")
     total = plan[-1][1]
     out: np.ndarray | None = None
     latents: np.ndarray | None = None
     weight = np.zeros(total, dtype=np.float32)
     audio_s = decode_s = 0.0
     done = 0  # latent blend: frames before this are decoded
+
+    def decoded(latent: np.ndarray) -> np.ndarray:
+        nonlocal out, decode_s
+        tc = time.perf_counter()
+        disp = np.asarray(decode(latent), dtype=np.float32)
+        decode_s += time.perf_counter() - tc
+        if out is None:
+            out = np.zeros((total, *disp.shape[1:]), dtype=np.float32)
+        return disp
+
     for i, (a, b) in enumerate(plan):
         a0 = max(a - context, 0)
         s0, s1 = window_samples(a0, b, fps, num_samples)
@@ -168,18 +174,11 @@ def run_windows(
             cross_fade_into(latents, weight, latent, plan, i)
             final = plan[i + 1][0] if i + 1 < len(plan) else total  # no later window reaches these frames
             if final > done:  # decode them now: the progress follows the decoding, as a stream does
-                tc = time.perf_counter()
-                disp = np.asarray(decode(latents[done:final] / weight[done:final, None]), dtype=np.float32)
-                decode_s += time.perf_counter() - tc
-                if out is None:
-                    out = np.zeros((total, *disp.shape[1:]), dtype=np.float32)
+                disp = decoded(latents[done:final] / weight[done:final, None])
                 out[done:final] = disp
                 done = final
         else:
-            disp = decode(latent)
-            decode_s += time.perf_counter() - tb
-            if out is None:
-                out = np.zeros((total, *disp.shape[1:]), dtype=np.float32)
+            disp = decoded(latent)
             cross_fade_into(out, weight, disp, plan, i)
         if progress is not None:
             progress(i + 1, len(plan))
