@@ -59,7 +59,7 @@ from scantalk.nn.inference import (
     window_frames,
     window_samples,
 )
-from scantalk.nn.windows import context_frames
+from scantalk.nn.windows import context_frames, minus_rest
 from scantalk.pipeline import PreparedFace, prepare_face, resolve_model
 from scantalk.runtime import apply_threads
 
@@ -150,6 +150,9 @@ class FaceStream:
         with torch.inference_mode():
             tmpl = torch.as_tensor(self.face.template, dtype=torch.float32, device=device)
             self.geometry = self.model.encode_mesh(tmpl, self.tops)
+            rest = self.model.rest_displacement(self.geometry, self.tops)
+        # the model's rest displacement, subtracted from every decoded frame (as the offline path does)
+        self._rest = None if rest is None else rest.float().cpu().numpy()
         self._resampler = None
         if sample_rate != SAMPLE_RATE:
             import soxr
@@ -274,7 +277,7 @@ class FaceStream:
         with encoder_window(self.model, self.encoder_window_s):
             values = encode_latent(self.model, self._audio[s0 - base : s1 - base], b - a0, self.device)[a - a0:]
             if self.blend == "output":
-                values = decode_latent(self.model, self.geometry, self.tops, values, self.device)
+                values = self._decode(values)
         ramp_in = self.ovl if a > 0 else 0
         ramp_out = 0 if last else self.ovl
         w = blend_weights(b - a, ramp_in, ramp_out)
@@ -293,7 +296,7 @@ class FaceStream:
         ready = self._num[:k] / self._den[:k].reshape(-1, *([1] * (self._num.ndim - 1)))
         self._num, self._den = self._num[k:], self._den[k:]
         if self.blend == "latent":  # final latents: decode these frames, once
-            ready = decode_latent(self.model, self.geometry, self.tops, ready, self.device)
+            ready = self._decode(ready)
         first = self._base
         self._base = done
         vertices = self.face.to_user(ready)
@@ -314,6 +317,10 @@ class FaceStream:
         if self.on_frames is not None:
             self.on_frames(first, vertices)
         return vertices
+
+    def _decode(self, latent: np.ndarray) -> np.ndarray:
+        """(n, V, 3) model-frame displacements of (n, h) latents, minus the rest displacement."""
+        return minus_rest(lambda z: decode_latent(self.model, self.geometry, self.tops, z, self.device), self._rest)(latent)
 
     def _audio_arrival(self, frame: int) -> float:
         """When the audio of frame ``frame`` (its centre sample) had arrived."""

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from scantalk.constants import SAMPLE_RATE
 from scantalk.frames import num_frames
 from scantalk.geometry.operators import SurfaceOperators
 from scantalk.nn.diffusion_net import TorchOperators
@@ -22,6 +23,7 @@ from scantalk.nn.windows import (
     context_frames,
     encoder_window,
     merge_threshold,
+    minus_rest,
     model_operators,
     run_windows,
     window_frames,
@@ -40,8 +42,26 @@ __all__ = [
     "model_operators",
     "num_frames",
     "predict_displacements",
+    "silence_latent",
     "window_plan",
 ]
+
+SILENCE_S = 3.0  # seconds of digital silence whose latent is the rest latent
+
+
+def silence_latent(model: Any, seconds: float = SILENCE_S, device: str = "cpu") -> tuple[float, ...]:
+    """The model's audio latent of silence: the time-mean of its latent for ``seconds`` of zero
+    samples, as ``ScanTalkConfig.rest_latent`` takes it (a tuple of ``config.latent`` floats)."""
+    wav = np.zeros(int(round(seconds * SAMPLE_RATE)), dtype=np.float32)
+    was_training = model.training
+    model.eval()
+    try:
+        with torch.inference_mode():
+            lat = encode_latent(model, wav, num_frames(wav.shape[0], model.config.fps), device)
+    finally:
+        model.train(was_training)
+    return tuple(float(x) for x in lat.astype(np.float64).mean(axis=0))
+
 
 
 def encode_latent(model: Any, waveform: np.ndarray, frames: int, device: str = "cpu") -> np.ndarray:
@@ -91,7 +111,8 @@ def predict_displacements(
         progress: called as ``progress(done, total)`` after each window.
 
     Returns:
-        the displacements and timings in seconds (``operators_s``, ``mesh_encoder_s``,
+        the displacements (minus the model's rest displacement, when its config has a
+        ``rest_latent``) and timings in seconds (``operators_s``, ``mesh_encoder_s``,
         ``audio_encoder_s``, ``decoder_s``) plus ``windows``.
     """
     timings: dict[str, float] = {}
@@ -105,10 +126,12 @@ def predict_displacements(
     tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
     with torch.inference_mode(), encoder_window(model, encoder_window_s):
         geometry = model.encode_mesh(tmpl, tops)
+        rest = model.rest_displacement(geometry, tops)
+        rest = None if rest is None else rest.float().cpu().numpy()
         timings["mesh_encoder_s"] = time.perf_counter() - t1
         out, audio_s, decode_s = run_windows(
             plan, fps, waveform.shape[0], lambda s0, s1, n: encode_latent(model, waveform[s0:s1], n, device),
-            lambda latent: decode_latent(model, geometry, tops, latent, device),
+            minus_rest(lambda latent: decode_latent(model, geometry, tops, latent, device), rest),
             context=context_frames(fps, context_s), blend=blend, progress=progress)
     timings["audio_encoder_s"] = audio_s
     timings["decoder_s"] = decode_s

@@ -65,6 +65,11 @@ class ScanTalkConfig:
             paper and the reference: a BiLSTM with latent/2 units per direction). Any other width adds
             ``temporal_projection`` (Linear width -> latent) in front of the decoder, so the decoder and
             its cost are unchanged while the speech path gets more capacity.
+        rest_latent: the audio latent of silence (``latent`` floats) or empty. When set, inference
+            subtracts the decoding of this latent from every frame (:meth:`ScanTalk.rest_displacement`),
+            so that silence leaves the face where the input put it: a trained decoder's output for
+            silence is a small constant offset (a few tenths of a mm), not zero. Computed from the
+            model itself by :func:`scantalk.nn.inference.silence_latent`; training never uses it.
         decoder_frame_chunk: frames folded into the channels per decoder pass (speed / memory).
         checkpoint_decoder: recompute decoder chunks in backward (bounds training memory to one chunk).
         fps: default frame rate of :meth:`ScanTalk.predict`.
@@ -85,12 +90,17 @@ class ScanTalkConfig:
     temporal_layers: int = 3
     temporal_dropout: float = 0.0
     temporal_width: int = 0
+    rest_latent: tuple[float, ...] = ()
     decoder_frame_chunk: int = 16
     checkpoint_decoder: bool = False
     fps: float = 30.0
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "mlp_hidden", tuple(int(h) for h in self.mlp_hidden))
+        try:
+            object.__setattr__(self, "rest_latent", tuple(float(x) for x in self.rest_latent))
+        except (TypeError, ValueError):
+            raise ConfigError(f"ScanTalkConfig.rest_latent must be a list of numbers, got {self.rest_latent!r}") from None
         for name in ("in_channels", "out_channels", "latent", "width", "n_block", "k_eig", "decoder_frame_chunk"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
@@ -114,6 +124,10 @@ class ScanTalkConfig:
             raise ConfigError(f"ScanTalkConfig.eps_mode {self.eps_mode!r} is not one of {EPS_MODES}")
         if not isinstance(self.audio, AudioEncoderConfig):
             raise ConfigError(f"ScanTalkConfig.audio must be an AudioEncoderConfig, got {type(self.audio).__name__}")
+        if self.rest_latent and (len(self.rest_latent) != self.latent
+                                 or not all(math.isfinite(x) for x in self.rest_latent)):
+            raise ConfigError(f"ScanTalkConfig.rest_latent must be empty or {self.latent} finite numbers, "
+                              f"got {len(self.rest_latent)} values")
         if not (isinstance(self.fps, (int, float)) and math.isfinite(self.fps) and self.fps > 0):
             raise ConfigError(f"ScanTalkConfig.fps must be a positive number, got {self.fps!r}")
 
@@ -126,6 +140,7 @@ class ScanTalkConfig:
         """JSON-serialisable dict (inverse: :meth:`from_dict`)."""
         d = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
         d["mlp_hidden"] = list(self.mlp_hidden)
+        d["rest_latent"] = list(self.rest_latent)
         d["audio"] = self.audio.to_dict()
         return d
 
@@ -141,8 +156,9 @@ class ScanTalkConfig:
         kw = {k: copy.deepcopy(v) for k, v in data.items()}
         if "audio" in kw and not isinstance(kw["audio"], AudioEncoderConfig):
             kw["audio"] = AudioEncoderConfig.from_dict(kw["audio"])
-        if "mlp_hidden" in kw:
-            kw["mlp_hidden"] = tuple(kw["mlp_hidden"])
+        for key in ("mlp_hidden", "rest_latent"):
+            if key in kw and isinstance(kw[key], (list, tuple)):
+                kw[key] = tuple(kw[key])
         try:
             return cls(**kw)
         except TypeError as exc:
@@ -303,6 +319,14 @@ class ScanTalk(nn.Module):
                               f"{tuple(geometry.shape)} and {tuple(latent.shape)}")
         return self.decoder.forward_broadcast(geometry, latent, ops, frame_chunk=self.config.decoder_frame_chunk)
 
+    def rest_displacement(self, geometry: torch.Tensor, ops: Any) -> torch.Tensor | None:
+        """(V, 3) the decoding of ``config.rest_latent`` (metres), which inference subtracts from every
+        frame; None when the config has no rest latent."""
+        if not self.config.rest_latent:
+            return None
+        rest = torch.tensor(self.config.rest_latent, dtype=geometry.dtype, device=geometry.device)[None]
+        return self.decode(geometry, rest, ops)[0]
+
     # -- end to end ------------------------------------------------------------------------------
 
     def forward(self, template: torch.Tensor, waveform: torch.Tensor, ops: Any, num_frames: int) -> torch.Tensor:
@@ -323,7 +347,9 @@ class ScanTalk(nn.Module):
         wav = self._waveform(waveform)
         latent = self.encode_audio(wav[None], int(num_frames))[0]
         geometry = self.encoder(tmpl[None], ops)[0]
-        return tmpl[None] + self.decode(geometry, latent, ops)
+        displacement = self.decode(geometry, latent, ops)
+        rest = self.rest_displacement(geometry, ops)
+        return tmpl[None] + (displacement if rest is None else displacement - rest[None])
 
     def predict(self, template: torch.Tensor, waveform: torch.Tensor, ops: Any, fps: float | None = None) -> torch.Tensor:
         """Inference: (T, V, 3) with T = :func:`scantalk.frames.num_frames` (N, fps) = round(N / 16 kHz * fps).

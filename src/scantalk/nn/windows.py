@@ -19,7 +19,7 @@ from scantalk.geometry.cache import get_operators
 from scantalk.geometry.operators import SurfaceOperators
 
 __all__ = ["POSITIONS_PER_S", "blend_weights", "context_frames", "cross_fade_into", "encoder_window",
-           "merge_threshold", "model_operators", "run_windows", "whisper_window_positions", "window_frames",
+           "merge_threshold", "minus_rest", "model_operators", "run_windows", "whisper_window_positions", "window_frames",
            "window_plan", "window_samples"]
 
 #: Whisper encoder positions per second of audio (two 10 ms mel frames per position)
@@ -225,3 +225,10 @@ def encoder_window(model: Any, seconds: float | None) -> Iterator[None]:
         yield
     finally:
         enc.inference_positions = old
+
+
+def minus_rest(decode: Callable[[Any], np.ndarray], rest: np.ndarray | None) -> Callable[[Any], np.ndarray]:
+    """``decode`` with the (V, 3) rest displacement subtracted from every frame (unchanged when None)."""
+    if rest is None:
+        return decode
+    return lambda latent: decode(latent) - rest[None]

@@ -196,6 +196,8 @@ class Trainer:
                 raise ConfigError(f"[model]: {exc}") from exc
         model = load_model(self.cfg.init_from)
         check_init_architecture(self.cfg.init_from, dict(self.cfg.model), model.config.to_dict())
+        if model.config.rest_latent:  # it describes the starting weights, not the ones trained here
+            model.config = model.config.replace(rest_latent=())
         return model
 
     def _audio_encoder(self, model: torch.nn.Module) -> torch.nn.Module:

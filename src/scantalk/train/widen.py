@@ -124,8 +124,9 @@ def _differences(wanted: Mapping[str, Any], have: Mapping[str, Any], prefix: str
 
 def check_init_architecture(init_from: str, wanted: Mapping[str, Any], have: Mapping[str, Any]) -> None:
     """``init_from`` fixes the architecture: a [model] section that says otherwise would be ignored
-    silently, so it is an error (run-time settings such as the decoder's frame chunk may differ)."""
-    runtime = {"decoder_frame_chunk", "checkpoint_decoder"}
+    silently, so it is an error (run-time settings such as the decoder's frame chunk, and the rest
+    latent, which the trainer drops, may differ)."""
+    runtime = {"decoder_frame_chunk", "checkpoint_decoder", "rest_latent"}
     diff = _differences({k: v for k, v in wanted.items() if k not in runtime}, have)
     if diff:
         raise ConfigError(f"init_from {init_from} has another architecture than [model]: {'; '.join(diff)}. "

@@ -35,6 +35,7 @@ from scantalk.nn.lite.diffusion_net import LiteDiffusionNet, LiteOperators
 from scantalk.nn.windows import (
     context_frames,
     encoder_window,
+    minus_rest,
     run_windows,
     window_plan,
 )
@@ -56,6 +57,7 @@ class LiteConfig:
     temporal_layers: int
     decoder_frame_chunk: int
     temporal_width: int = 0
+    rest_latent: tuple[float, ...] = ()
 
 
 class LiteScanTalk:
@@ -108,6 +110,12 @@ class LiteScanTalk:
         return self.decoder.forward_broadcast(geometry, latent, ops, frame_chunk=self.config.decoder_frame_chunk,
                                               workers=workers)
 
+    def rest_displacement(self, geometry: np.ndarray, ops: LiteOperators) -> np.ndarray | None:
+        """(V, 3) the decoding of the config's rest latent (metres), or None (as the torch model)."""
+        if not self.config.rest_latent:
+            return None
+        return self.decode(geometry, np.asarray(self.config.rest_latent, dtype=np.float32)[None], ops)[0]
+
 
 _WHISPER_DIMS = ("d_model", "encoder_layers", "encoder_attention_heads", "num_mel_bins", "max_source_positions")
 
@@ -137,7 +145,8 @@ def _supported(doc: dict[str, Any], directory: Path) -> LiteConfig | None:
                           operator_method=str(m.get("operator_method", "auto")), eps_mode=str(m.get("eps_mode", "reference")),
                           fps=float(m.get("fps", 30.0)), temporal_layers=int(m.get("temporal_layers", 3)),
                           decoder_frame_chunk=int(m.get("decoder_frame_chunk", 16)),
-                          temporal_width=int(m.get("temporal_width", 0)))
+                          temporal_width=int(m.get("temporal_width", 0)),
+                          rest_latent=tuple(float(x) for x in m.get("rest_latent") or ()))
     except (KeyError, TypeError, ValueError) as exc:
         raise CheckpointError(f"{directory / CONFIG_NAME}: invalid model config ({exc})") from None
 
@@ -212,12 +221,13 @@ def predict_displacements(
     timings["operators_s"] = time.perf_counter() - t0
     t1 = time.perf_counter()
     geometry = model.encode_mesh(template, ops)
+    rest = model.rest_displacement(geometry, ops)
     timings["mesh_encoder_s"] = time.perf_counter() - t1
     plan = window_plan(total, fps, window_s, overlap_s, context_s)
     with encoder_window(model, encoder_window_s):
         out, audio_s, decode_s = run_windows(
             plan, fps, wave.shape[0], lambda s0, s1, n: model.encode_audio(wave[s0:s1], n, workers=workers),
-            lambda latent: model.decode(geometry, latent, ops, workers=workers),
+            minus_rest(lambda latent: model.decode(geometry, latent, ops, workers=workers), rest),
             context=context_frames(fps, context_s), blend=blend, progress=progress)
     timings.update(audio_encoder_s=audio_s, decoder_s=decode_s, windows=float(len(plan)))
     return out, timings
