@@ -45,26 +45,32 @@ def targets(q: dict) -> list[dict]:
     th = THRESHOLDS
     out: list[dict] = []
 
-    def add(name: str, value: str, need: str, met: bool, gap: str = "") -> None:
-        out.append({"name": name, "value": value, "need": need, "met": bool(met), "gap": "" if met else gap})
+    def add(name: str, value: str, need: str, met: bool, gap: str = "", oracle: bool | None = None) -> None:
+        out.append({"name": name, "value": value, "need": need, "met": bool(met), "gap": "" if met else gap,
+                    "oracle_met": oracle})
+
+    def closure_ok(p: dict) -> bool:
+        return p["closure"] >= th["closure"] and p["closure"] - p["closure_chance"] >= th["closure_above_chance"]
+
+    def r_ok(p: dict) -> bool:
+        return p["r_speech"] >= th["r_speech"] and p["r_speech"] - p["r_speech_chance"] >= th["r_speech_above_chance"]
 
     rs = q["real_speech"]
     for mesh in TARGET_MESHES:
         if mesh not in rs:
             continue
-        p = rs[mesh]["pooled"]["model"]
+        p, o = rs[mesh]["pooled"]["model"], rs[mesh]["pooled"].get("oracle")
         need = th[f"opening_{mesh}_mm"]
         add(f"{mesh}: open-vowel opening ({rs[mesh]['lips']} lips)", f"{_f(p['opening_mm'])} mm", f">= {_f(need, 1)} mm",
-            p["opening_mm"] >= need, f"{_f(need - p['opening_mm'])} mm short")
+            p["opening_mm"] >= need, f"{_f(need - p['opening_mm'])} mm short", o and o["opening_mm"] >= need)
         add(f"{mesh}: p/b/m closure", f"{_pct(p['closure'])} (chance {_pct(p['closure_chance'])})",
-            f">= {_pct(th['closure'])} and >= chance + {_pct(th['closure_above_chance'])}",
-            p["closure"] >= th["closure"] and p["closure"] - p["closure_chance"] >= th["closure_above_chance"],
+            f">= {_pct(th['closure'])} and >= chance + {_pct(th['closure_above_chance'])}", closure_ok(p),
             f"{100 * max(th['closure'] - p['closure'], th['closure_above_chance'] - (p['closure'] - p['closure_chance'])):.0f} "
-            "percentage points short")
+            "percentage points short", o and closure_ok(o))
         add(f"{mesh}: r_speech", f"{_f(p['r_speech'])} (chance {_f(p['r_speech_chance'])})",
-            f">= {_f(th['r_speech'])} and >= chance + {_f(th['r_speech_above_chance'])}",
-            p["r_speech"] >= th["r_speech"] and p["r_speech"] - p["r_speech_chance"] >= th["r_speech_above_chance"],
-            f"{_f(max(th['r_speech'] - p['r_speech'], th['r_speech_above_chance'] - (p['r_speech'] - p['r_speech_chance'])))} short")
+            f">= {_f(th['r_speech'])} and >= chance + {_f(th['r_speech_above_chance'])}", r_ok(p),
+            f"{_f(max(th['r_speech'] - p['r_speech'], th['r_speech_above_chance'] - (p['r_speech'] - p['r_speech_chance'])))} short",
+            o and r_ok(o))
     fams = {**q["procedural"].get("test_seen_topology", {}), **q["procedural"].get("test_unseen_topology", {})}
     ratios = {f: r["model"]["lve_mm2"] / min(r[b]["lve_mm2"] for b in BASELINES) for f, r in fams.items()}
     worst = max(ratios, key=ratios.get)
@@ -108,10 +114,11 @@ def targets(q: dict) -> list[dict]:
 
 
 def _targets_table(q: dict) -> list[str]:
-    rows = ["| target | measured | needed | verdict |", "|---|---|---|---|"]
+    rows = ["| target | measured | needed | verdict | rig oracle (true alignment) |", "|---|---|---|---|---|"]
     for t in targets(q):
         verdict = "**met**" if t["met"] else f"**missed** ({t['gap']})"
-        rows.append(f"| {t['name']} | {t['value']} | {t['need']} | {verdict} |")
+        oracle = {None: "-", True: "meets it", False: "misses it too"}[t["oracle_met"]]
+        rows.append(f"| {t['name']} | {t['value']} | {t['need']} | {verdict} | {oracle} |")
     return rows
 
 
@@ -169,6 +176,12 @@ def _reading(q: dict) -> str:
     parts = [f"{len(met)} of the {len(ts)} targets are met."]
     if missed:
         parts.append("Missed: " + "; ".join(f"{t['name']} ({t['value']}, needs {t['need']}: {t['gap']})" for t in missed) + ".")
+        both = [t["name"] for t in missed if t["oracle_met"] is False]
+        if both:
+            parts.append("The procedural rig driven by the true phone alignment (the oracle) misses "
+                         + ("it" if len(both) == 1 else "these") + " too: " + "; ".join(both)
+                         + ". A model that learns this rig's motion cannot meet "
+                         + ("it" if len(both) == 1 else "them") + " as the scorer is specified.")
         vl = [v for _, v in tr.get("val_loss_curve", [])]
         trend = ("the validation loss was lowest at the last validation (still falling)" if vl and vl[-1] <= min(vl)
                  else f"the validation loss was lowest at step {tr['best_step']} of {tr['steps']}" if vl else "")
@@ -211,6 +224,7 @@ def card_markdown(q: dict, config: dict) -> str:
         + f"). {tr['steps']} steps "
         f"({_f(tr['epochs'], 1)} epochs), {_f(tr['wall_hours'])} h on a shared {q['machine']['cpu_count']}-core CPU; selected step "
         f"{tr['best_step']} (validation LVE {_f(tr['val_lve_best_mm2'])} mm^2).",
+        *_rest_line(q, m),
         "", "![training curve: top, training loss per step (log scale, mean of 20); bottom, validation LVE per epoch]"
         "(training_curve.png)", "",
         "## Targets (issue 9)", "", *_targets_table(q), "", _reading(q), "",
@@ -237,6 +251,21 @@ def card_markdown(q: dict, config: dict) -> str:
         "Whisper tiny.en: MIT. The procedural heads and espeak-ng speech carry no restriction.", "",
     ]
     return "\n".join(lines)
+
+
+def _rest_line(q: dict, m: dict) -> list[str]:
+    """The rest calibration bullet (only for a model whose config has a rest latent)."""
+    rest = q.get("rest", {})
+    if not m.get("rest_latent") or not rest.get("rest_latent"):
+        return []
+    sizes = [(k, v) for k, v in rest.items() if isinstance(v, dict)]
+    lo, hi = min(sizes, key=lambda kv: kv[1]["mean_mm"]), max(sizes, key=lambda kv: kv[1]["mean_mm"])
+    return [
+        "- **Rest calibration**: `config.json` holds `rest_latent`, the model's audio latent of digital silence "
+        "(`scantalk.nn.inference.silence_latent`); every engine subtracts its decoding from every frame, so that "
+        "silence leaves the face at the input. Without it the decoder adds, on the real meshes below, "
+        f"{_f(lo[1]['mean_mm'], 3)} mm ({lo[0]}) to {_f(hi[1]['mean_mm'], 3)} mm ({hi[0]}) on average "
+        f"(at most {_f(max(v['max_mm'] for _, v in sizes))} mm) to every frame. Training never sees it."]
 
 
 def _speed_sentence(q: dict) -> str:

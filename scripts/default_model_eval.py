@@ -248,6 +248,26 @@ def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
 # ------------------------------------------------------------------------------------------ speed
 
 
+def rest_offsets(model, shared: Path) -> dict:
+    """Size (mm) of the rest displacement inference subtracts (``ScanTalkConfig.rest_latent``) on
+    each real mesh: what the decoder would add to the face in silence without it."""
+    import torch
+
+    from scantalk.nn.inference import model_operators
+
+    out: dict = {"rest_latent": bool(model.config.rest_latent)}
+    if not model.config.rest_latent:
+        return out
+    for label, rel, *_ in REAL_MESHES:
+        mesh = model_frame_mesh(shared / "data" / "meshes" / rel)
+        tops = model.prepare_operators(model_operators(model, mesh.vertices, mesh.faces))
+        with torch.inference_mode():
+            geometry = model.encode_mesh(torch.as_tensor(mesh.vertices, dtype=torch.float32), tops)
+            mag = np.linalg.norm(model.rest_displacement(geometry, tops).numpy(), axis=1) * 1000.0
+        out[label] = {"mean_mm": float(mag.mean()), "max_mm": float(mag.max())}
+    return out
+
+
 def speed(models: dict[str, object], shared: Path, repeats: int = 1) -> dict:
     """Seconds of prediction per second of audio on FLAME_sample with the VOCA test sentence."""
     mesh = model_frame_mesh(shared / "data" / "meshes" / "flame" / "FLAME_sample.ply")

@@ -121,6 +121,7 @@ def stage_package(run: Path) -> None:
 
     from scantalk.nn.audio import AudioEncoderConfig
     from scantalk.nn.checkpoint import load_model, save_checkpoint
+    from scantalk.nn.inference import silence_latent
     from scantalk.nn.scantalk import ScanTalk
 
     src = run / "train" / "checkpoints" / "best"
@@ -136,6 +137,8 @@ def stage_package(run: Path) -> None:
         if not torch.equal(ref[k], v):
             raise SystemExit(f"the trained audio encoder differs from tiny.en at {k}: it was not frozen")
     model.load_state_dict(trained.state_dict())
+    # the latent of silence, whose decoding inference subtracts: silence leaves the face at the input
+    model.config = model.config.replace(rest_latent=silence_latent(model))
     ASSET.mkdir(parents=True, exist_ok=True)
     meta = json.loads((src / "trainer_state.json").read_text())
     save_checkpoint(model, ASSET, card=(ASSET / "README.md").read_text() if (ASSET / "README.md").exists() else None,
@@ -257,6 +260,7 @@ def stage_evaluate(run: Path, per_family: int) -> None:
             f.write_text(json.dumps(fn(), default=float))
         quality[key] = json.loads(f.read_text())
     models = {"new": model, "previous": load_model(previous_model(run)).eval()}
+    quality["rest"] = ev.rest_offsets(model, SHARED)
     quality["speed"] = ev.speed(models, SHARED, repeats=3)  # best of 3 each: one run swings with the load
     size = sum(p.stat().st_size for p in ASSET.iterdir() if p.name in ("model.safetensors", "config.json"))
     cfg = json.loads((ASSET / "config.json").read_text())
