@@ -7,7 +7,9 @@
    default model animates the neutral from espeak-ng speech; the 52 weights are solved per frame
    (:func:`scantalk.export.blendshapes.solve_blendshapes`), re-synthesised, and compared on the
    mouth region (lip region derived on the mesh) with the motion's RMS; baselines: the static
-   neutral and the best jawOpen-only fit. Weights per phone class (open vowels, p/b/m, rounded).
+   neutral and the best jawOpen-only fit; and the solver's own error on motion that is in the span
+   (the ARKit rig itself driven by the true articulation of the same sentence). Weights per phone
+   class (open vowels, p/b/m, rounded).
 2. A frame of the procedural head animated by the add-on (installed from its zip, text input,
    shape keys), rendered by Cycles on the CPU -> ``docs/images/blender_frame.png``.
 3. ``docs/blender_results.json`` and the README section between the ``blender`` markers, both from
@@ -82,7 +84,15 @@ def measure_arkit() -> dict:
     coef = np.linalg.lstsq(b, x, rcond=None)[0]
     unbounded = rig.neutral[None].repeat(len(verts), 0).astype(np.float64)
     unbounded[:, lip] += (b @ coef).T.reshape(len(verts), len(lip), 3)
+    # the solver on motion that IS in the span: the ARKit rig itself driven by the true articulation
+    # of the same utterance (the synthetic data's ARKit mapping), solved with the same settings
+    from scantalk.data.synthetic.articulation import phones_to_tracks
+
+    tracks = phones_to_tracks([(p.symbol, p.start, p.end) for p in utt.phones], verts.shape[0], FPS)
+    in_span = ark.animate(tracks)
+    span_sol = solve_blendshapes(in_span, rig, FPS, vertex_weights=mouth_w)
     errors = {
+        "in_span_reference": region_error(rig.synthesize(span_sol.weights), in_span, rig.neutral, lip),
         "solve_mouth_weighted": region_error(rig.synthesize(sol.weights), verts, rig.neutral, lip),
         "solve_uniform": region_error(rig.synthesize(uniform.weights), verts, rig.neutral, lip),
         "unbounded_floor": region_error(unbounded, verts, rig.neutral, lip),
@@ -186,11 +196,19 @@ def readme_section(r: dict) -> str:
     e = a["mouth_region"]
     rows = "\n".join(
         f"| {name} | {e[key]['rms_error'] * 1000:.3f} | {100 * e[key]['relative']:.1f} % |"
-        for name, key in ((f"{a['shapes']} ARKit shapes, mouth-weighted (the CLI's default)", "solve_mouth_weighted"),
+        for name, key in ((("the ARKit rig driven by the true articulation (in the span: the solver's own error)",
+                            "in_span_reference"),) if "in_span_reference" in e else ()) + ((f"{a['shapes']} ARKit shapes, mouth-weighted (the CLI's default)", "solve_mouth_weighted"),
                           (f"{a['shapes']} ARKit shapes, uniform weights", "solve_uniform"),
                           ("unbounded weights, lip region only (the span's floor)", "unbounded_floor"),
                           ("jawOpen only (baseline)", "jaw_only"),
                           ("static neutral (baseline)", "static")))
+    span_note = ""
+    if "in_span_reference" in e:
+        ref = e["in_span_reference"]
+        span_note = (f" On motion that is in the span (the first row: the ARKit rig itself, driven by the true "
+                     f"articulation of the same sentence, {ref['motion_rms'] * 1000:.3f} mm RMS) the same solve leaves "
+                     f"{100 * ref['relative']:.1f} % ({'within' if ref['relative'] <= a['target_relative'] else 'above'} "
+                     "the target): what is missed is the model's motion, not the solver.")
     cls = "\n".join(
         f"| {label} | {c['frames']} | {c['jawOpen']:.3f} | {c['closure']:.3f} | {c['mouthPucker']:.3f} |"
         for label, c in a["classes"].items())
@@ -257,7 +275,7 @@ model animates the neutral ({a['frames']} frames of espeak-ng speech), the weigh
 relative to the motion's RMS there ({e['static']['motion_rms'] * 1000:.3f} mm); target <= 10 %: **{met}**
 ({100 * e['solve_mouth_weighted']['relative']:.1f} %). Even unbounded weights leave
 {100 * e['unbounded_floor']['relative']:.1f} %: the model's lip motion on this mesh is only partly in the span of
-ARKit's shapes, and the bounded fit loses the rest to weights that would have to leave [0, 1].
+ARKit's shapes, and the bounded fit loses the rest to weights that would have to leave [0, 1].{span_note}
 
 | fit | RMS error mm | relative |
 |---|---:|---:|
