@@ -17,7 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from default_model_card import targets  # noqa: E402
+from default_model_card import targets
 
 
 def summarise(quality: dict) -> dict:
