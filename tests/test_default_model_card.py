@@ -78,3 +78,21 @@ def test_quality_numbers_are_finite_where_they_are_reported(quality):
         for k, p in r["pooled"].items():
             assert p["clips"] == 0 or math.isfinite(p["r_speech"]), (mesh, k)
     assert quality["training"]["steps"] > 0 and quality["speed"]["load_average"]
+
+
+def test_candidate_comparison_states_the_cards_verdicts(quality, tmp_path):
+    """scripts/compare_model_quality.py reports each target as the card does; the committed
+    experiment holds every target for each candidate."""
+    spec = importlib.util.spec_from_file_location("compare_model_quality", ROOT / "scripts" / "compare_model_quality.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    s = mod.summarise(quality)
+    card = _card_module()
+    assert [(t["name"], t["met"]) for t in s["targets"]] == [(t["name"], t["met"]) for t in card.targets(quality)]
+    assert s["targets_met"] == sum(t["met"] for t in card.targets(quality))
+    fam = next(iter(quality["procedural"]["test_seen_topology"]))
+    assert s["families"][fam]["lve_mm2"] == quality["procedural"]["test_seen_topology"][fam]["model"]["lve_mm2"]
+    experiment = json.loads((ROOT / "docs" / "experiments" / "second_synth_draw_quality.json").read_text())
+    for cand in experiment["candidates"].values():
+        assert [t["name"] for t in cand["targets"]] == [t["name"] for t in s["targets"]]
+        assert cand["targets_met"] == sum(t["met"] for t in cand["targets"])
