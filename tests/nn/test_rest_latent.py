@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from scantalk.errors import ConfigError
+from scantalk.errors import CheckpointError, ConfigError
 from scantalk.geometry.cache import get_operators
 from scantalk.nn import lite
 from scantalk.nn.audio import AudioEncoderConfig
@@ -86,6 +86,14 @@ def test_the_numpy_engine_and_the_stream_subtract_the_same_rest(models, face):
     _, rest, _, rest_dir, ops = models
     engine = lite.load_lite_model(rest_dir)
     assert engine is not None and engine.config.rest_latent == rest.config.rest_latent
+    broken = json.loads((rest_dir / "config.json").read_text())
+    broken["model"]["rest_latent"] = broken["model"]["rest_latent"][:3]
+    bad_dir = rest_dir.parent / "broken_rest"
+    bad_dir.mkdir(exist_ok=True)
+    (bad_dir / "config.json").write_text(json.dumps(broken))
+    (bad_dir / "model.safetensors").write_bytes((rest_dir / "model.safetensors").read_bytes())
+    with pytest.raises(CheckpointError, match="rest_latent must hold 8 finite numbers"):
+        lite.load_lite_model(bad_dir)
     speech = voiced_tone(2.3)
     kw = {"window_s": 1.0, "overlap_s": 0.4, "context_s": 0.3}
     ref, _ = predict_displacements(rest, face.vertices, face.faces, speech, 30.0, operators=ops, **kw)

@@ -140,6 +140,10 @@ def _supported(doc: dict[str, Any], directory: Path) -> LiteConfig | None:
         return None
     if m.get("in_channels", 3) != 3 or m.get("out_channels", 3) != 3:
         return None
+    rest = m.get("rest_latent") or ()
+    if rest and (len(rest) != int(m.get("latent", 0)) or not np.isfinite(np.asarray(rest, dtype=np.float64)).all()):
+        raise CheckpointError(f"{directory / CONFIG_NAME}: rest_latent must hold {m.get('latent')} finite numbers, "
+                              f"got {len(rest)}")
     try:
         return LiteConfig(latent=int(m["latent"]), n_block=int(m["n_block"]), k_eig=int(m["k_eig"]),
                           operator_method=str(m.get("operator_method", "auto")), eps_mode=str(m.get("eps_mode", "reference")),
