@@ -39,10 +39,10 @@ FPS = 30.0
 REAL_MESHES = [
     ("FLAME_sample", "flame/FLAME_sample.ply", "inner", "all", "FLAME topology (seen), inner lips"),
     ("FLAME_sample_remeshed", "flame/FLAME_sample_remeshed.ply", "outer", "all", "unseen topology, outer-lip midpoints"),
-    ("BIWI_6 M6", "biwi6_templates/M6.obj", "auto", "one", "BIWI_6 test subject"),
-    ("Multiface 20181017", "multiface_templates/20181017.ply", "auto", "one", "Multiface test subject"),
-    ("thanos", "other_topologies/thanos.ply", "auto", "one", "unseen stylised topology"),
-    ("head_scan_47k", "scans/head_scan_47k.obj", "auto", "one", "raw scan, lips closed"),
+    ("BIWI_6 M6", "biwi6_templates/M6.obj", "auto", "short", "BIWI_6 test subject"),
+    ("Multiface 20181017", "multiface_templates/20181017.ply", "auto", "short", "Multiface test subject"),
+    ("thanos", "other_topologies/thanos.ply", "auto", "short", "unseen stylised topology"),
+    ("head_scan_47k", "scans/head_scan_47k.obj", "auto", "short", "raw scan, lips closed"),
 ]
 SHORT_CLIPS = {
     "voca_test_sentence": "voca_test_sentence.wav",
