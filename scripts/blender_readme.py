@@ -53,6 +53,7 @@ def frame_visemes(phones: list[tuple[str, float, float]], num_frames: int, fps: 
 
 def measure_arkit() -> dict:
     from scantalk.data.synthetic.arkit import ArkitRig
+    from scantalk.data.synthetic.articulation import phones_to_tracks
     from scantalk.data.tts import synthesize
     from scantalk.export.blendshapes import (
         BlendshapeRig,
@@ -86,8 +87,6 @@ def measure_arkit() -> dict:
     unbounded[:, lip] += (b @ coef).T.reshape(len(verts), len(lip), 3)
     # the solver on motion that IS in the span: the ARKit rig itself driven by the true articulation
     # of the same utterance (the synthetic data's ARKit mapping), solved with the same settings
-    from scantalk.data.synthetic.articulation import phones_to_tracks
-
     tracks = phones_to_tracks([(p.symbol, p.start, p.end) for p in utt.phones], verts.shape[0], FPS)
     in_span = ark.animate(tracks)
     span_sol = solve_blendshapes(in_span, rig, FPS, vertex_weights=mouth_w)

@@ -127,8 +127,7 @@ def real_speech(model, shared: Path, *, log=print) -> dict:
         rig = FaceRig.build(mesh)
         lips = lip_vertices(mesh.vertices, mesh.faces, kind)
         reg = regions(mesh, rig, lips)
-        clips = {"all": {**SHORT_CLIPS, **LONG_CLIPS}, "short": SHORT_CLIPS,
-                 "one": dict(list(SHORT_CLIPS.items())[:1])}[which]
+        clips = {"all": {**SHORT_CLIPS, **LONG_CLIPS}, "short": SHORT_CLIPS}[which]
         gaps, phones_of, still = {}, {}, {}
         for clip, fname in clips.items():
             phones = read_phone_alignment(audio_dir / "alignments" / f"{clip}.tsv")
@@ -245,7 +244,7 @@ def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
     return out
 
 
-# ------------------------------------------------------------------------------------------ speed
+# ------------------------------------------------------------------------------------------ rest calibration
 
 
 def rest_offsets(model, shared: Path) -> dict:
@@ -266,6 +265,9 @@ def rest_offsets(model, shared: Path) -> dict:
             mag = np.linalg.norm(model.rest_displacement(geometry, tops).numpy(), axis=1) * 1000.0
         out[label] = {"mean_mm": float(mag.mean()), "max_mm": float(mag.max())}
     return out
+
+
+# ------------------------------------------------------------------------------------------ speed
 
 
 def speed(models: dict[str, object], shared: Path, repeats: int = 1) -> dict:

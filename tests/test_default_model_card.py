@@ -3,7 +3,6 @@ state every target of issue 9 as met or missed by the numbers."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import math
 from pathlib import Path
@@ -11,15 +10,13 @@ from pathlib import Path
 import pytest
 
 from scantalk.assets import default_model_path
+from tests.support.scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _card_module():
-    spec = importlib.util.spec_from_file_location("default_model_card", ROOT / "scripts" / "default_model_card.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    return load_script("scripts/default_model_card.py")
 
 
 @pytest.fixture(scope="module")
@@ -83,10 +80,7 @@ def test_quality_numbers_are_finite_where_they_are_reported(quality):
 def test_candidate_comparison_states_the_cards_verdicts(quality, tmp_path):
     """scripts/compare_model_quality.py reports each target as the card does; the committed
     experiment holds every target for each candidate."""
-    spec = importlib.util.spec_from_file_location("compare_model_quality", ROOT / "scripts" / "compare_model_quality.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    s = mod.summarise(quality)
+    s = load_script("scripts/compare_model_quality.py").summarise(quality)
     card = _card_module()
     assert [(t["name"], t["met"]) for t in s["targets"]] == [(t["name"], t["met"]) for t in card.targets(quality)]
     assert s["targets_met"] == sum(t["met"] for t in card.targets(quality))

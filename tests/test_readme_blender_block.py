@@ -4,18 +4,12 @@ the numbers."""
 
 from __future__ import annotations
 
-import importlib.util
 import json
 from pathlib import Path
 
+from tests.support.scripts import load_script
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _script():
-    spec = importlib.util.spec_from_file_location("blender_readme", ROOT / "scripts" / "blender_readme.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def test_blender_block_is_generated_from_the_committed_results():
@@ -23,7 +17,7 @@ def test_blender_block_is_generated_from_the_committed_results():
     readme = (ROOT / "README.md").read_text()
     begin, end = "<!-- blender:begin -->", "<!-- blender:end -->"
     block = readme[readme.index(begin) + len(begin) + 1: readme.index(end)]
-    assert block == _script().readme_section(results)
+    assert block == load_script("scripts/blender_readme.py").readme_section(results)
     a = results["arkit"]
     relative = a["mouth_region"]["solve_mouth_weighted"]["relative"]
     assert a["met"] == (relative <= a["target_relative"])

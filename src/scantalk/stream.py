@@ -56,6 +56,7 @@ from scantalk.nn.inference import (
     encode_latent,
     encoder_window,
     merge_threshold,
+    rest_offset,
     window_frames,
     window_samples,
 )
@@ -150,9 +151,9 @@ class FaceStream:
         with torch.inference_mode():
             tmpl = torch.as_tensor(self.face.template, dtype=torch.float32, device=device)
             self.geometry = self.model.encode_mesh(tmpl, self.tops)
-            rest = self.model.rest_displacement(self.geometry, self.tops)
-        # the model's rest displacement, subtracted from every decoded frame (as the offline path does)
-        self._rest = None if rest is None else rest.float().cpu().numpy()
+            rest = rest_offset(self.model, self.geometry, self.tops)
+        # (n, h) latents -> (n, V, 3) model-frame displacements minus the rest (as the offline path)
+        self._decode = minus_rest(lambda z: decode_latent(self.model, self.geometry, self.tops, z, self.device), rest)
         self._resampler = None
         if sample_rate != SAMPLE_RATE:
             import soxr
@@ -317,10 +318,6 @@ class FaceStream:
         if self.on_frames is not None:
             self.on_frames(first, vertices)
         return vertices
-
-    def _decode(self, latent: np.ndarray) -> np.ndarray:
-        """(n, V, 3) model-frame displacements of (n, h) latents, minus the rest displacement."""
-        return minus_rest(lambda z: decode_latent(self.model, self.geometry, self.tops, z, self.device), self._rest)(latent)
 
     def _audio_arrival(self, frame: int) -> float:
         """When the audio of frame ``frame`` (its centre sample) had arrived."""

@@ -42,6 +42,7 @@ __all__ = [
     "model_operators",
     "num_frames",
     "predict_displacements",
+    "rest_offset",
     "silence_latent",
     "window_plan",
 ]
@@ -62,6 +63,12 @@ def silence_latent(model: Any, seconds: float = SILENCE_S, device: str = "cpu") 
         model.train(was_training)
     return tuple(float(x) for x in lat.astype(np.float64).mean(axis=0))
 
+
+def rest_offset(model: Any, geometry: torch.Tensor, tops: TorchOperators) -> np.ndarray | None:
+    """(V, 3) float32 the model's rest displacement (metres) that inference subtracts from every frame,
+    or None when its config has no ``rest_latent``. Call under ``torch.inference_mode()``."""
+    rest = model.rest_displacement(geometry, tops)
+    return None if rest is None else rest.float().cpu().numpy()
 
 
 def encode_latent(model: Any, waveform: np.ndarray, frames: int, device: str = "cpu") -> np.ndarray:
@@ -126,8 +133,7 @@ def predict_displacements(
     tmpl = torch.as_tensor(template, dtype=torch.float32, device=device)
     with torch.inference_mode(), encoder_window(model, encoder_window_s):
         geometry = model.encode_mesh(tmpl, tops)
-        rest = model.rest_displacement(geometry, tops)
-        rest = None if rest is None else rest.float().cpu().numpy()
+        rest = rest_offset(model, geometry, tops)
         timings["mesh_encoder_s"] = time.perf_counter() - t1
         out, audio_s, decode_s = run_windows(
             plan, fps, waveform.shape[0], lambda s0, s1, n: encode_latent(model, waveform[s0:s1], n, device),

@@ -156,9 +156,6 @@ class ScanTalkConfig:
         kw = {k: copy.deepcopy(v) for k, v in data.items()}
         if "audio" in kw and not isinstance(kw["audio"], AudioEncoderConfig):
             kw["audio"] = AudioEncoderConfig.from_dict(kw["audio"])
-        for key in ("mlp_hidden", "rest_latent"):
-            if key in kw and isinstance(kw[key], (list, tuple)):
-                kw[key] = tuple(kw[key])
         try:
             return cls(**kw)
         except TypeError as exc:
