@@ -80,6 +80,11 @@ def test_decimated_flame_face_keeps_its_mouth_and_exact_transfer(shared_file):
     assert locate_mouth(new).method == "opening"
     disp = np.random.default_rng(0).normal(size=(2, mesh.num_vertices, 3))
     np.testing.assert_allclose(corr.transfer(disp), _reference(mesh, corr, disp), rtol=0, atol=1e-12)
+    # the decimated slit can be zipped shut (the sealed-mouth training copies)
+    from scantalk.data.synthetic.transfer import seal_mouth
+
+    sealed = seal_mouth(new)
+    assert locate_mouth(sealed).method != "opening" and len(sealed.faces) > len(new.faces)
 
 
 def test_head_motion_is_rigid_smooth_and_starts_still():
@@ -91,3 +96,46 @@ def test_head_motion_is_rigid_smooth_and_starts_still():
     d = lambda x: np.linalg.norm(x[:, 0] - x[:, 100], axis=-1)  # noqa: E731
     np.testing.assert_allclose(d(out), d(v), atol=1e-6)  # distances kept: rigid
     assert np.abs(out - v).max() > 0.002
+
+
+def _boundary_edge_count(faces: np.ndarray) -> int:
+    from scantalk.geometry.topology import edge_topology
+
+    return int(np.sum(edge_topology(faces).valence == 1))
+
+
+@pytest.mark.parametrize("triangulation", ["grid", "random"])
+def test_sealed_mouth_closes_the_slit_keeping_vertices_manifold_and_orientation(triangulation):
+    from scantalk.data.synthetic.transfer import seal_mouth
+    from scantalk.geometry.face.features import mouth_opening_loop
+    from scantalk.geometry.topology import boundary_loops, edge_topology, inconsistent_edges
+
+    head = procedural_head(seed=4, resolution=3000, triangulation=triangulation)
+    loop = mouth_opening_loop(head.vertices, head.faces)
+    assert loop is not None
+    sealed = seal_mouth(head)
+    # the same vertices (so the same ground truth), only faces added: a strip of len(loop) - 2
+    assert np.array_equal(sealed.vertices, head.vertices)
+    assert np.array_equal(sealed.faces[: len(head.faces)], head.faces)
+    assert len(sealed.faces) - len(head.faces) == len(loop) - 2
+    # the slit's edges are interior now; the outer border is untouched
+    assert _boundary_edge_count(head.faces) - _boundary_edge_count(sealed.faces) == len(loop)
+    assert len(boundary_loops(sealed.faces)) == len(boundary_loops(head.faces)) - 1
+    assert mouth_opening_loop(sealed.vertices, sealed.faces) is None
+    assert int(edge_topology(sealed.faces).valence.max()) == 2
+    assert inconsistent_edges(sealed.faces) == inconsistent_edges(head.faces) == 0
+    # the strip lies in the slit: every new triangle joins the upper and the lower lip
+    new = sealed.faces[len(head.faces):]
+    ys = head.vertices[new, 1]
+    mid = head.vertices[loop, 1].mean()
+    corners = np.isin(new, loop[[np.argmin(head.vertices[loop, 0]), np.argmax(head.vertices[loop, 0])]])
+    assert np.all(corners.any(1) | ((ys > mid).any(1) & (ys <= mid).any(1)))
+
+
+def test_seal_mouth_refuses_a_face_without_an_opening():
+    from scantalk.data.synthetic.transfer import seal_mouth
+
+    head = procedural_head(seed=4, resolution=2000, triangulation="grid")
+    sealed = seal_mouth(head)
+    with pytest.raises(MeshError, match="no mouth opening"):
+        seal_mouth(sealed)

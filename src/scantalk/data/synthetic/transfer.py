@@ -11,7 +11,9 @@ truth motion of the new mesh (exactly so where new vertices coincide with origin
   original vertex, optionally slid to a random point of an incident triangle (``jitter``); regions
   grow along edges, so the two lips of a mouth opening never merge;
 - :func:`subdivide` -- each triangle split into four at points placed randomly along its edges
-  (a finer topology; new vertices lie strictly inside the original edges).
+  (a finer topology; new vertices lie strictly inside the original edges);
+- :func:`seal_mouth` -- the mouth slit zipped shut with a strip of triangles (the same vertices,
+  so the identity correspondence): the slit-free topology of raw scans and remeshed faces.
 
 Both shuffle the vertex order (``shuffle=True``) so that nothing can rely on index alignment.
 """
@@ -202,3 +204,75 @@ def subdivide(mesh: Mesh, *, spread: float = 0.3, shuffle: bool = True, seed: in
     bary[rows, j] = w_first
     bary[rows, (j + 1) % 3] = 1.0 - w_first
     return _finish(mesh, face, bary, new_faces, shuffle, rng)
+
+
+def seal_mouth(mesh: Mesh, loop: np.ndarray | None = None) -> Mesh:
+    """The same vertices with the mouth opening closed by a strip of triangles (no new vertices).
+
+    Raw scans, remeshed faces and sculpted busts usually have no mouth slit: their lips touch and
+    the surface runs across. A face whose slit is zipped shut has that topology with the original
+    vertices, so the ground truth (T, V, 3) of the slit face is the ground truth of the sealed one
+    (the correspondence is the identity). The upper and lower arcs of the opening (split at its
+    leftmost and rightmost vertices, x = the mouth's width in the model frame) are stitched by
+    rungs that advance along whichever arc is behind in relative arc length; every new triangle
+    traverses its opening edge against the existing face, so the orientation stays consistent.
+
+    Args:
+        mesh: a model-frame face (metres, y up, +z front).
+        loop: the opening's ordered boundary vertex ids; default
+            :func:`scantalk.geometry.face.features.mouth_opening_loop`.
+
+    Raises:
+        MeshError: no mouth opening is found, or most of the strip would make edges non-manifold.
+    """
+    from scantalk.geometry.face.features import mouth_opening_loop
+    v, f = mesh.vertices, np.asarray(mesh.faces, dtype=np.int64)
+    if loop is None:
+        loop = mouth_opening_loop(v, f)
+    if loop is None or len(loop) < 4:
+        raise MeshError("seal_mouth: no mouth opening (a boundary loop below the nose) on this mesh")
+    loop = np.asarray(loop, dtype=np.int64)
+    i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
+    rolled = np.roll(loop, -i0)
+    k = (i1 - i0) % len(loop)
+    upper, lower = rolled[: k + 1], np.concatenate([rolled[k:], rolled[:1]])[::-1]  # both corner -> corner
+
+    def progress(arc: np.ndarray) -> np.ndarray:
+        step = np.linalg.norm(np.diff(v[arc], axis=0), axis=1)
+        s = np.concatenate([[0.0], np.cumsum(step)])
+        return s / max(s[-1], 1e-12)
+
+    su, sl = progress(upper), progress(lower)
+    tris: list[tuple[int, int, int]] = []
+    i = j = 0
+    while i < len(upper) - 1 or j < len(lower) - 1:
+        take_upper = j == len(lower) - 1 or (i < len(upper) - 1 and su[i + 1] <= sl[j + 1])
+        if take_upper:
+            tris.append((upper[i], upper[i + 1], lower[j]))
+            i += 1
+        else:
+            tris.append((lower[j], lower[j + 1], upper[i]))
+            j += 1
+    # orient each new triangle against the existing half-edge of its opening edge, and skip the few
+    # whose edge the mesh already uses twice (decimated corners where the lips are joined by a
+    # chord): a pinhole stays there rather than a non-manifold edge
+    half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    existing = {(int(a), int(b)) for a, b in half}
+    uses: dict[tuple[int, int], int] = {}
+    for a, b in half:
+        key = (min(int(a), int(b)), max(int(a), int(b)))
+        uses[key] = uses.get(key, 0) + 1
+    kept: list[tuple[int, int, int]] = []
+    for a, b, c in (t for t in tris if len(set(t)) == 3):
+        if (int(a), int(b)) in existing:
+            a, b = b, a
+        edges = [(min(int(x), int(y)), max(int(x), int(y))) for x, y in ((a, b), (b, c), (c, a))]
+        if any(uses.get(e, 0) >= 2 for e in edges):
+            continue
+        for e in edges:
+            uses[e] = uses.get(e, 0) + 1
+        kept.append((int(a), int(b), int(c)))
+    if len(kept) < max(2, len(loop) // 2):
+        raise MeshError(f"seal_mouth: only {len(kept)} of {len(loop) - 2} strip triangles fit (lips already joined)")
+    faces = np.concatenate([f, np.array(kept, dtype=np.int64)])
+    return Mesh(v.copy(), faces)
