@@ -30,6 +30,7 @@ from scantalk.data.tts import Voice, synthesize
 from scantalk.errors import ConfigError, MeshError
 from scantalk.frames import num_frames
 from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.face.cut import MouthCut, cut_mouth_open
 from scantalk.geometry.face.features import face_likeness, locate_mouth, nose_tip
 from scantalk.geometry.io import read_mesh
 from scantalk.geometry.mesh import Mesh
@@ -115,6 +116,8 @@ class PreparedFace:
         fixed: the repair result (its ``lift`` maps per-work-vertex values to the input's vertices),
             or None without repair.
         report: what was found and done (input, repair, alignment, face_check, mouth, warnings).
+        cut: the closed mouth cut open for the model (:func:`scantalk.geometry.face.cut.cut_mouth_open`),
+            or None: the model then sees ``template`` and ``work.faces`` themselves.
     """
 
     user_mesh: Any
@@ -123,20 +126,33 @@ class PreparedFace:
     align: Any
     fixed: Any
     report: dict[str, Any]
-    #: the model's surface operators of ``template`` (filled on first use, reused by batch and stream)
+    #: the model's surface operators of ``model_vertices`` (filled on first use, reused by batch and stream)
     operators: Any = None
+    cut: MouthCut | None = None
+
+    @property
+    def model_vertices(self) -> np.ndarray:
+        """(V_model, 3) model-frame vertices the network sees (``template``, plus the cut's copies)."""
+        return self.template if self.cut is None else self.cut.vertices
+
+    @property
+    def model_faces(self) -> np.ndarray:
+        """The faces the network sees (``work.faces``, or the cut's)."""
+        return self.work.faces if self.cut is None else self.cut.faces
 
     def model_operators(self, model: Any) -> Any:
-        """The operators ``model`` needs for ``template`` (computed or read from the cache once)."""
+        """The operators ``model`` needs for ``model_vertices`` (computed or read from the cache once)."""
         if self.operators is None:
-            self.operators = model_operators(model, self.template, self.work.faces)
+            self.operators = model_operators(model, self.model_vertices, self.model_faces)
         return self.operators
 
     def to_user(self, disp: np.ndarray, *, check: bool = True) -> np.ndarray:
-        """(T, V_work, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame.
+        """(T, V_model, 3) model-frame displacements -> (T, V_input, 3) float32 vertices in the input's frame.
 
         ``check=False`` when the caller validates the result itself (:meth:`Animation.checked`).
         """
+        if self.cut is not None:
+            disp = self.cut.merge(disp)
         disp_user = self.align.alignment.displacement_to_user(disp).astype(np.float32)
         if self.fixed is not None:
             disp_user = self.fixed.lift(disp_user)
@@ -160,12 +176,14 @@ def prepare_face(
     landmarks: np.ndarray | None = None,
     repair: bool = True,
     max_vertices: int = DEFAULT_MAX_VERTICES,
+    mouth_cut: bool = True,
 ) -> PreparedFace:
     """Read (a path) or take (a Mesh) a face mesh, repair it and put it into the model frame.
 
     ``duration_s`` and ``fps`` only size the time/memory estimate of the ``max_vertices`` refusal.
     The other arguments are :func:`animate`'s; ``landmarks`` are (68,) or (51,) vertex ids of
-    the input mesh or (K, 3) points in its frame.
+    the input mesh or (K, 3) points in its frame. ``mouth_cut``: a face without a mouth opening is
+    cut open along its lip contact line for the model (see :mod:`scantalk.geometry.face.cut`).
     """
 
     user_mesh = mesh if isinstance(mesh, Mesh) else read_mesh(mesh)
@@ -203,9 +221,17 @@ def prepare_face(
     report["face"] = _face_report(user_mesh.name, template, work.faces, align.alignment, warnings)
     report["face_check"] = {k: report["face"][k] for k in ("nose_prominence_m", "looks_like_face")}
     report["mouth_opening"] = report["face"]["mouth_opening"]
+    cut = cut_mouth_open(template, work.faces) if mouth_cut and not report["mouth_opening"] else None
+    report["mouth_cut"] = cut.to_dict() if cut is not None else None
+    if cut is not None:  # the model sees an opening after all: say what was done instead
+        warnings[:] = [w for w in warnings if not w.endswith("cannot part")]
+        warnings.append(f"{user_mesh.name}: no mouth opening; the model sees it cut open along the lip contact line "
+                        f"({cut.to_dict()['width_mm']:.0f} mm); your mesh keeps its faces, so the lips stretch apart "
+                        "but do not separate (--no-mouth-cut feeds the mesh as it is)")
     for w in warnings:
         log.warning(w)
-    return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report)
+    return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report,
+                        cut=cut)
 
 
 #: ``engine="auto"`` runs the numpy engine for jobs of at most this many vertices x frames: it saves
@@ -272,6 +298,7 @@ def animate(
     landmarks: np.ndarray | None = None,
     repair: bool = True,
     max_vertices: int = DEFAULT_MAX_VERTICES,
+    mouth_cut: bool = True,
     window_s: float = 20.0,
     overlap_s: float = 1.0,
     encoder_window_s: float | None = None,
@@ -297,6 +324,8 @@ def animate(
             frame (see :func:`scantalk.geometry.align.estimate_alignment`).
         repair: clean up the mesh first (recommended for scans; the identity on clean meshes).
         max_vertices: refuse larger meshes (after repair) with an estimate of time and memory.
+        mouth_cut: cut a closed mouth open along its lip contact line for the model (the output keeps
+            the input's vertices and faces; see :mod:`scantalk.geometry.face.cut`).
         window_s, overlap_s: the audio window and the cross-faded overlap, in seconds.
         encoder_window_s: the audio encoder's padded window in seconds (None = its full window, 30 s
             for Whisper; see :func:`scantalk.nn.windows.encoder_window`).
@@ -324,9 +353,9 @@ def animate(
     face = mesh if isinstance(mesh, PreparedFace) else prepare_face(
         mesh, duration_s=duration, fps=fps, scale=scale, units=units, up=up, forward=forward,
         transform=transform, auto_orient=auto_orient, landmarks=landmarks, repair=repair,
-        max_vertices=max_vertices,
+        max_vertices=max_vertices, mouth_cut=mouth_cut,
     )
-    lite = numpy_engine(model, device, engine, face.template.shape[0] * num_frames(waveform.shape[0], fps))
+    lite = numpy_engine(model, device, engine, face.model_vertices.shape[0] * num_frames(waveform.shape[0], fps))
     if lite is None:
         plan = apply_threads(plan)
     report = copy.deepcopy(face.report)
@@ -344,7 +373,7 @@ def animate(
         t_ops = time.perf_counter()
         operators = face.model_operators(lite)
         t_ops = time.perf_counter() - t_ops
-        disp, timings = predict_numpy(lite, face.template, operators, waveform, fps, workers=plan.frame_workers,
+        disp, timings = predict_numpy(lite, face.model_vertices, operators, waveform, fps, workers=plan.frame_workers,
                                       **windows)
     else:
         from scantalk.nn.inference import predict_displacements
@@ -353,7 +382,7 @@ def animate(
         t_ops = time.perf_counter()
         operators = face.model_operators(model)
         t_ops = time.perf_counter() - t_ops
-        disp, timings = predict_displacements(model, face.template, face.work.faces, waveform, fps,
+        disp, timings = predict_displacements(model, face.model_vertices, face.model_faces, waveform, fps,
                                               operators=operators, device=device, **windows)
     timings["operators_s"] = t_ops
     vertices = face.to_user(disp, check=False)  # Animation.checked below is the one check

@@ -149,7 +149,7 @@ class FaceStream:
         self.model = resolve_model(model, device)
         self.tops = self.model.prepare_operators(self.face.model_operators(self.model))
         with torch.inference_mode():
-            tmpl = torch.as_tensor(self.face.template, dtype=torch.float32, device=device)
+            tmpl = torch.as_tensor(self.face.model_vertices, dtype=torch.float32, device=device)
             self.geometry = self.model.encode_mesh(tmpl, self.tops)
             rest = rest_offset(self.model, self.geometry, self.tops)
         # (n, h) latents -> (n, V, 3) model-frame displacements minus the rest (as the offline path)
@@ -162,7 +162,7 @@ class FaceStream:
         self._audio = np.zeros(0, dtype=np.float32)  # 16 kHz mono samples from _sample_base on
         self._sample_base = 0  # samples before this are no longer needed (their windows are done)
         # weighted sums of the pending frames: audio latents (blend "latent") or displacements
-        width = (self.model.config.latent,) if blend == "latent" else (self.face.template.shape[0], 3)
+        width = (self.model.config.latent,) if blend == "latent" else (self.face.model_vertices.shape[0], 3)
         self._num = np.zeros((0, *width), dtype=np.float32)
         self._den = np.zeros(0, dtype=np.float32)
         self._base = 0  # index of the first pending frame

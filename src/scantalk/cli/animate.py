@@ -84,6 +84,9 @@ def add_alignment_arguments(p: argparse.ArgumentParser) -> None:
                    help="fit the pose from the geometry (default); --no-auto-orient keeps the axes as given")
     g.add_argument("--no-repair", action="store_true", help="skip scan repair (not recommended for scans)")
     g.add_argument("--max-vertices", type=int, default=250_000, help="refuse larger meshes (default 250000)")
+    g.add_argument("--mouth-cut", action=argparse.BooleanOptionalAction, default=True,
+                   help="cut a closed mouth open along the lip contact line for the model (default; the output "
+                        "keeps your mesh's vertices and faces); --no-mouth-cut feeds the mesh as it is")
 
 
 def alignment_options(args: argparse.Namespace) -> dict:
@@ -92,7 +95,7 @@ def alignment_options(args: argparse.Namespace) -> dict:
         scale=args.scale, units=args.units, up=args.up, forward=args.forward,
         transform=_read_transform(args.transform) if args.transform else None, auto_orient=args.auto_orient,
         landmarks=_read_landmarks(args.landmarks) if args.landmarks else None,
-        repair=not args.no_repair, max_vertices=args.max_vertices,
+        repair=not args.no_repair, max_vertices=args.max_vertices, mouth_cut=args.mouth_cut,
     )
 
 

@@ -26,6 +26,7 @@ import numpy as np
 from scantalk.errors import MeshError
 from scantalk.geometry import topology as T
 from scantalk.geometry.align import estimate_alignment
+from scantalk.geometry.face.cut import cut_mouth_open
 from scantalk.geometry.face.features import locate_mouth, mouth_opening_loop, nose_tip
 from scantalk.geometry.face.pose import rotation_angle_deg
 from scantalk.geometry.face.units import guess_units
@@ -167,7 +168,12 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
                             "for DiffusionNet operators")
         if info["components"]["count"] > 1:
             warnings.append(f"{info['components']['count']} components")
-        if not info["mouth_opening"]["likely"]:
+        cut = cut_mouth_open(model, f) if not info["mouth_opening"]["likely"] else None
+        info["mouth_cut"] = cut.to_dict() if cut is not None else None
+        if cut is not None:
+            warnings.append(f"no mouth opening found: animate cuts it open along the lip contact line for the model "
+                            f"({cut.to_dict()['width_mm']:.0f} mm); the lips stretch apart but do not separate")
+        elif not info["mouth_opening"]["likely"]:
             warnings.append("no mouth opening found: the lips can move but not part")
     if mesh.is_point_cloud and finite and mesh.num_vertices >= 20:
         _pose(v, None, info, warnings)
@@ -254,6 +260,10 @@ def format_report(info: dict[str, Any]) -> str:
         m = info.get("mouth")
         if m:
             lines.append(f"  mouth: {'found by ' + m['method'] + ' at ' + _fmt(m['centre']) if m['found'] else m['reason']}")
+        if info.get("mouth_cut"):
+            mc = info["mouth_cut"]
+            lines.append(f"  mouth cut for the model: {mc['width_mm']:.0f} mm along the lip contact line "
+                         f"({mc['duplicated_vertices']} vertices split)")
         lines.append(f"  non-manifold edges: {info['non_manifold_edges']}, non-manifold vertices: "
                      f"{info['non_manifold_vertices']}")
         lines.append(f"  unreferenced vertices: {info['unreferenced_vertices']}, duplicate vertices: "

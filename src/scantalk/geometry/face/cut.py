@@ -1,0 +1,131 @@
+"""Cut a closed mouth open along its lip contact line, for the model's input only.
+
+Every face the default model was trained on has a mouth slit (a boundary loop between the lips);
+on a face without one (a raw scan, a remesh, a sculpted bust with closed lips) the upper and the
+lower lip are joined by the surface, the surface operators couple them, and the model hardly
+opens the mouth. :func:`cut_mouth_open` gives the model a slit instead: the edge path along the lip
+contact line (:func:`~scantalk.geometry.face.features.lip_line`, joined by shortest edge paths) is
+split, each inner path vertex duplicated and its faces below the line moved to the copy. The
+model predicts on the cut mesh; :meth:`MouthCut.merge` maps its displacements back to the user's
+vertices (a path vertex moves by the mean of its two copies: the user's mesh keeps its topology,
+so its lips stretch apart rather than separate). A cut is only used when our own mouth finder
+then sees a proper mouth opening on it.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from itertools import pairwise
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
+
+from scantalk.geometry.face.features import lip_line, mouth_opening_loop, nose_tip
+
+__all__ = ["MouthCut", "cut_mouth_open"]
+
+#: a contact line that rises or falls more than this across the mouth is not one (two lips mixed up)
+_MAX_LINE_RISE_M = 0.008
+
+
+@dataclass(frozen=True)
+class MouthCut:
+    """The mesh the model sees and how to map its output back.
+
+    Attributes:
+        vertices: (V + K, 3) model-frame vertices: the input's, then the K duplicated path vertices.
+        faces: (F, 3) the input's faces, those below the contact line re-pointed to the copies.
+        source: (K,) input vertex id of each copy.
+        num_vertices: V, the input's vertex count.
+        path: the contact path's vertex ids (input ids, left to right).
+    """
+
+    vertices: np.ndarray
+    faces: np.ndarray
+    source: np.ndarray
+    num_vertices: int
+    path: np.ndarray
+
+    def merge(self, displacement: np.ndarray) -> np.ndarray:
+        """(..., V + K, 3) displacements on the cut mesh -> (..., V, 3) on the input's vertices."""
+        d = np.asarray(displacement)
+        out = d[..., : self.num_vertices, :].copy()
+        out[..., self.source, :] = 0.5 * (out[..., self.source, :] + d[..., self.num_vertices:, :])
+        return out
+
+    def to_dict(self) -> dict:
+        return {"duplicated_vertices": int(self.source.size), "path_vertices": int(self.path.size),
+                "width_mm": round(1000.0 * float(np.ptp(self.vertices[self.path, 0])), 1)}
+
+
+def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
+    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
+    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    n = len(v)
+    return sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+
+
+def _contact_path(v: np.ndarray, f: np.ndarray, line: np.ndarray) -> np.ndarray | None:
+    """Shortest edge paths joining consecutive lip-line vertices, as one simple path (or None)."""
+    graph = _edge_graph(v, f)
+    gaps = np.linalg.norm(np.diff(v[line], axis=0), axis=1)
+    _, pred = dijkstra(graph, indices=line[:-1], return_predecessors=True, limit=4.0 * float(gaps.max()) + 1e-9)
+    path = [int(line[0])]
+    for k, (a, b) in enumerate(pairwise(line)):
+        seg = [int(b)]
+        while seg[-1] != int(a):
+            p = int(pred[k, seg[-1]])
+            if p < 0:
+                return None
+            seg.append(p)
+        path += seg[::-1][1:]
+    out = np.asarray(path, dtype=np.int64)
+    return out if len(np.unique(out)) == len(out) else None
+
+
+def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
+    """The face cut open along its lip contact line, or None when it needs no cut or has no clear line.
+
+    Args:
+        vertices: (V, 3) model-frame positions (metres, y up, +z front).
+        faces: (F, 3) triangles.
+
+    Returns:
+        None when the mesh already has a mouth opening, when no lip contact line is found, when the
+        line is not level (its two ends more than 8 mm apart in height, or the path wanders), or when
+        the cut does not yield a mouth opening; else the :class:`MouthCut`.
+    """
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    if len(f) == 0 or mouth_opening_loop(v, f) is not None:
+        return None
+    line = lip_line(v, nose_tip(v))
+    if line is None or float(np.ptp(v[line, 1])) > _MAX_LINE_RISE_M:
+        return None
+    path = _contact_path(v, f, line)
+    if path is None or len(path) < 4 or float(np.ptp(v[path, 1])) > _MAX_LINE_RISE_M:
+        return None
+    inner = path[1:-1]
+    order = np.argsort(v[path, 0], kind="stable")
+    centroid = v[f].mean(axis=1)
+    below = np.isin(f, inner).any(axis=1) & (centroid[:, 1] < np.interp(centroid[:, 0], v[path[order], 0], v[path[order], 1]))
+    above = np.isin(f, inner).any(axis=1) & ~below
+    # a path vertex is split only where faces lie on both sides of it (else the copy would be unused)
+    on_below = np.zeros(len(v), bool)
+    on_above = np.zeros(len(v), bool)
+    on_below[f[below].reshape(-1)] = True
+    on_above[f[above].reshape(-1)] = True
+    split = inner[on_below[inner] & on_above[inner]]
+    if split.size < 2:
+        return None
+    copy_of = np.full(len(v), -1, dtype=np.int64)
+    copy_of[split] = len(v) + np.arange(split.size)
+    new_faces = f.copy()
+    sub = new_faces[below]
+    moved = copy_of[sub]
+    new_faces[below] = np.where(moved >= 0, moved, sub)
+    new_vertices = np.concatenate([v, v[split]])
+    if mouth_opening_loop(new_vertices, new_faces) is None:
+        return None
+    return MouthCut(new_vertices, new_faces, split, len(v), path)
