@@ -19,6 +19,8 @@ README_END = "<!-- default-model-quality:end -->"
 UNSEEN_PAIRS = {
     "biwi6/decimated": "biwi6", "multiface/decimated": "multiface", "vocaset/decimated": "vocaset",
     "procedural/decimated": "procedural", "procedural/random": "procedural", "flame/remeshed": "vocaset",
+    # the seen faces with the mouth slit zipped shut (scripts/default_model_eval.procedural)
+    "biwi6/sealed": "biwi6", "multiface/sealed": "multiface", "vocaset/sealed": "vocaset", "procedural/sealed": "procedural",
 }
 BASELINES = ("static", "time_mean", "mismatched_audio")
 LIP_BASELINES = ("static", "time_mean", "mismatched_audio", "voice_activity", "oracle")
@@ -146,14 +148,30 @@ def _clips_scored(q: dict) -> str:
 def _lipsync_table(q: dict) -> list[str]:
     rows = ["| mesh (lips) | clips | output | opening mm | opening / mouth width | closure (chance) | r_speech (chance) |",
             "|---|---|---|---|---|---|---|"]
+    cuts = q.get("mouth_cut", {})
     for mesh, r in q["real_speech"].items():
-        for k in ("model", *LIP_BASELINES):
-            p = r["pooled"][k]
-            name = {"model": "**model**", "time_mean": "time-mean of the output", "mismatched_audio": "model, mismatched audio",
-                    "voice_activity": "voice activity", "oracle": "rig oracle (true alignment)", "static": "static face"}[k]
+        outputs = [("model", r["pooled"]["model"])]
+        if mesh in cuts:
+            outputs.append(("no_cut", cuts[mesh]["without_cut"]["model"]))
+        outputs += [(k, r["pooled"][k]) for k in LIP_BASELINES]
+        for k, p in outputs:
+            name = {"model": "**model**" + (" (mouth cut open)" if mesh in cuts else ""),
+                    "no_cut": "model, mesh as it is (`--no-mouth-cut`)", "time_mean": "time-mean of the output",
+                    "mismatched_audio": "model, mismatched audio", "voice_activity": "voice activity",
+                    "oracle": "rig oracle (true alignment)", "static": "static face"}[k]
             rows.append(f"| {mesh} ({r['lips']}) | {int(p['clips'])} | {name} | {_f(p['opening_mm'])} | {_f(p['opening_rel'], 3)} | "
                         f"{_pct(p['closure'])} ({_pct(p['closure_chance'])}) | {_f(p['r_speech'])} ({_f(p['r_speech_chance'])}) |")
     return rows
+
+
+def _cut_sentence(q: dict) -> str:
+    """What cutting a closed mouth open does, on the real meshes it applies to (empty when none)."""
+    cuts = q.get("mouth_cut", {})
+    parts = [f"{mesh}: {_f(q['real_speech'][mesh]['pooled']['model']['opening_mm'])} mm, "
+             f"{_f(c['without_cut']['model']['opening_mm'])} mm without the cut ({c['cut']['width_mm']:.0f} mm cut)"
+             for mesh, c in cuts.items()]
+    return ("Meshes without a mouth opening are cut open along the lip contact line for the model, as `scantalk animate` "
+            "does (open-vowel opening " + "; ".join(parts) + ").") if parts else ""
 
 
 def _stillness_table(q: dict) -> list[str]:
@@ -233,11 +251,13 @@ def card_markdown(q: dict, config: dict) -> str:
         "closure: share of p/b/m whose minimum gap is within max(1 mm, 25 % of the opening) of rest; r_speech: Pearson r of "
         "the gap with the phones' opening profile over speech frames only; chance: the same output circularly shifted "
         "by 0.5 s .. T-0.5 s. Inner lips: the mouth-opening loop; outer: lip bulges above and below the lip line. "
-        + _clips_scored(q), "",
+        + _clips_scored(q) + (" " + _cut_sentence(q) if _cut_sentence(q) else ""), "",
         *_lipsync_table(q), "",
         "## Held-out procedural sequences", "",
         "Test voices, sentences and identities, seen and unseen topologies (mm / mm^2; LVE over the lip region; baselines: "
-        "the neutral face, the time-mean of the model's own output, the model on another sentence's audio):", "",
+        "the neutral face, the time-mean of the model's own output, the model on another sentence's audio; "
+        "`/sealed`: the seen-topology test faces with the mouth slit zipped shut, the topology of raw scans and remeshes, "
+        "animated as `scantalk animate` does: cut open along the lip contact line where one is found):", "",
         *_procedural_table(q), "",
         "## Stillness", "",
         "On the real clips: mean displacement over silence frames; per-vertex largest motion while speaking, 95th "
@@ -293,7 +313,7 @@ def readme_section(q: dict, config: dict) -> str:
         f"Measured by `scripts/train_default_model.py` ({tr['steps']} training steps, {_f(tr['wall_hours'])} h on a shared "
         f"{q['machine']['cpu_count']}-core CPU); the full card with every baseline: [model card](src/scantalk/assets/default_model/README.md). "
         f"Lip sync on real speech with forced phone alignments (score and, in brackets, the same output shifted in time):",
-        "", *rows, "",
+        "", *rows, "", *([_cut_sentence(q), ""] if _cut_sentence(q) else []),
         f"Targets of issue 9: {sum(t['met'] for t in ts)} of {len(ts)} met.", "", *_targets_table(q), "",
         README_END,
     ])

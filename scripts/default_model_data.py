@@ -23,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from scantalk.atomic import atomic_save_npy, atomic_write_text
-from scantalk.data.synthetic.transfer import decimate, seal_mouth
+from scantalk.data.synthetic.transfer import decimate
 from scantalk.geometry.io import read_mesh, write_mesh
 from scantalk.geometry.mesh import Mesh
 
@@ -90,8 +90,7 @@ def _write_wav(path: Path, audio: np.ndarray) -> None:
 
 
 def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 16, seed: int = 0,
-                 per_epoch: int = 1, max_train: int = 0, train_list: list[str] | None = None,
-                 sealed: tuple[int, ...] = ()) -> dict:
+                 per_epoch: int = 1, max_train: int = 0, train_list: list[str] | None = None) -> dict:
     """Write the decimated, augmented training dataset (see the module docstring); returns its summary.
 
     ``copies`` versions of each training sequence are written (copy 0 keeps the clean audio when
@@ -100,10 +99,7 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
     once at the same cost while half the sentences come with degraded audio. ``max_train > 0`` keeps
     that many source sequences, evenly spaced (the frozen Whisper features of a new sequence cost a
     full 30 s encoder pass, several seconds on a busy CPU: fewer sentences, more epochs). ``train_list``
-    (names ``<source>-d<copy>``) fixes the training split instead, as the shipped model's was. The
-    decimated faces of the copies in ``sealed`` get their mouth slit zipped shut
-    (:func:`scantalk.data.synthetic.transfer.seal_mouth`: same vertices, so the same ground truth),
-    the topology of raw scans, remeshed faces and busts, which have no slit."""
+    (names ``<source>-d<copy>``) fixes the training split instead, as the shipped model's was."""
     import soundfile
 
     desc = json.loads((src / "dataset.json").read_text())
@@ -134,8 +130,6 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
             if (key, c) not in decimated:
                 mesh = read_mesh(src / meta["neutral"])
                 d, corr = decimate_to(mesh, seed=zlib.crc32(f"{key}/{c}".encode()) ^ seed)
-                if c in sealed:
-                    d = seal_mouth(d)
                 dkey = f"{key}-d{c}"
                 write_mesh(dst / "meshes" / f"{dkey}.ply", d)
                 # the template as the dataset reader will see it (the file's precision)

@@ -57,13 +57,22 @@ LONG_CLIPS = {
 }
 
 
-def predict(model, template: np.ndarray, faces: np.ndarray, waveform: np.ndarray, fps: float = FPS) -> np.ndarray:
-    """(T, V, 3) model-frame displacements (metres), as ``scantalk animate`` computes them."""
+def predict(model, template: np.ndarray, faces: np.ndarray, waveform: np.ndarray, fps: float = FPS,
+            mouth_cut: bool = True) -> np.ndarray:
+    """(T, V, 3) model-frame displacements (metres), as ``scantalk animate`` computes them
+    (``mouth_cut=False``: as ``--no-mouth-cut``)."""
     try:
         from scantalk.nn.inference import predict_displacements
     except ImportError:
         from scantalk.animate import predict_displacements
-    disp, _ = predict_displacements(model, np.asarray(template, np.float64), faces, waveform, fps)
+    from scantalk.geometry.face.cut import cut_mouth_open
+
+    template = np.asarray(template, np.float64)
+    cut = cut_mouth_open(template, faces) if mouth_cut else None  # a closed mouth is cut open, as animate does
+    if cut is None:
+        disp, _ = predict_displacements(model, template, faces, waveform, fps)
+    else:
+        disp = cut.merge(predict_displacements(model, cut.vertices, cut.faces, waveform, fps)[0])
     return np.asarray(disp, dtype=np.float64)
 
 
@@ -117,11 +126,13 @@ def _fit(signal: np.ndarray, T: int) -> np.ndarray:
     return np.concatenate([signal] * reps)[:T]
 
 
-def real_speech(model, shared: Path, *, log=print) -> dict:
-    """Lip-sync scores and stillness on the real meshes (see the module docstring)."""
+def real_speech(model, shared: Path, *, log=print, mouth_cut: bool = True, only: tuple[str, ...] = ()) -> dict:
+    """Lip-sync scores and stillness on the real meshes (see the module docstring); ``only``: these labels."""
     audio_dir = shared / "data" / "audio"
     out: dict = {}
     for label, rel, kind, which, role in REAL_MESHES:
+        if only and label not in only:
+            continue
         t0 = time.perf_counter()
         mesh = model_frame_mesh(shared / "data" / "meshes" / rel)
         rig = FaceRig.build(mesh)
@@ -132,7 +143,7 @@ def real_speech(model, shared: Path, *, log=print) -> dict:
         for clip, fname in clips.items():
             phones = read_phone_alignment(audio_dir / "alignments" / f"{clip}.tsv")
             wav = load_audio(audio_dir / fname, SAMPLE_RATE)
-            disp = predict(model, mesh.vertices, mesh.faces, wav)
+            disp = predict(model, mesh.vertices, mesh.faces, wav, mouth_cut=mouth_cut)
             gaps[clip] = lip_gap(mesh.vertices[None] + disp, lips.upper, lips.lower)
             phones_of[clip] = phones
             still[clip] = stillness(disp, phones, reg)
@@ -174,6 +185,21 @@ def real_speech(model, shared: Path, *, log=print) -> dict:
     return out
 
 
+def mouth_cut_effect(model, shared: Path, *, log=print) -> dict:
+    """On the real meshes that ``scantalk animate`` cuts open (no mouth opening, a level lip contact
+    line), the pooled real-speech scores without the cut (``--no-mouth-cut``) and the cut's size."""
+    from scantalk.geometry.face.cut import cut_mouth_open
+
+    out: dict = {}
+    for label, rel, *_ in REAL_MESHES:
+        mesh = model_frame_mesh(shared / "data" / "meshes" / rel)
+        cut = cut_mouth_open(mesh.vertices, mesh.faces)
+        if cut is not None:
+            plain = real_speech(model, shared, log=log, mouth_cut=False, only=(label,))[label]
+            out[label] = {"cut": cut.to_dict(), "without_cut": plain["pooled"]}
+    return out
+
+
 # ------------------------------------------------------------------------------------------ procedural
 
 
@@ -188,8 +214,11 @@ def family(name: str) -> str:
 
 def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
     """LVE / MVE / FDD and the lip-gap spread per family on the test splits, with the baselines
-    (``per_family`` sequences of each family; 0 = all of them)."""
+    (``per_family`` sequences of each family; 0 = all of them). The unseen-topology split also holds
+    ``<family>/sealed``: the seen-topology test sequences on their face with the mouth slit zipped
+    shut (:func:`scantalk.data.synthetic.transfer.seal_mouth`), scored on the same lip region."""
     from scantalk.data.datasets import GenericDataset
+    from scantalk.data.synthetic.transfer import seal_mouth
     from scantalk.evaluate.metrics import compute_metrics
     from scantalk.geometry.regions import find_lip_and_upper_regions
 
@@ -202,25 +231,33 @@ def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
         by_fam: dict[str, list[str]] = {}
         for n in names:
             by_fam.setdefault(family(n), []).append(n)
-        chosen = [n for fam in sorted(by_fam) for n in (by_fam[fam][:per_family] if per_family > 0 else by_fam[fam])]
-        audio_pool = [ds[index[n]].audio for n in chosen[:8]]
+        if split == "test_unseen_topology":
+            # the seen-topology test faces with their mouth slit zipped shut: the slit-free topology of
+            # raw scans and remeshes, with the exact ground truth (same vertices)
+            for n in meta["splits"].get("test_seen_topology", []):
+                if n in index:
+                    by_fam.setdefault(f"{family(n)}/sealed", []).append(n)
+        # the sealed families last, so that the others keep their mismatched-audio pairing
+        order = sorted(by_fam, key=lambda fam: (fam.endswith("/sealed"), fam))
+        chosen = [(fam, n) for fam in order for n in (by_fam[fam][:per_family] if per_family > 0 else by_fam[fam])]
+        audio_pool = [ds[index[n]].audio for _, n in chosen[:8]]
         res: dict = {}
         masks: dict = {}
-        for k, n in enumerate(chosen):
+        for k, (fam, n) in enumerate(chosen):
             seq = ds[index[n]]
-            fam = family(n)
             tpl = seq.template.astype(np.float64)
+            faces = seal_mouth(Mesh(tpl, seq.faces)).faces if fam.endswith("/sealed") else seq.faces
             if seq.topology not in masks:
                 r = find_lip_and_upper_regions(tpl, seq.faces)
                 masks[seq.topology] = (r.lip_idx, r.upper_idx, lip_vertices(tpl, seq.faces))
             lip, up, lips = masks[seq.topology]
             gt = seq.vertices.astype(np.float64)
-            pred = tpl[None] + predict(model, tpl, seq.faces, seq.audio)
+            pred = tpl[None] + predict(model, tpl, faces, seq.audio)
             T = min(len(pred), len(gt))
             pred, gt = pred[:T], gt[:T]
             other = audio_pool[(k + 3) % len(audio_pool)]
             other = np.resize(other, seq.audio.shape[0]).astype(np.float32)  # tiles / crops
-            mism = (tpl[None] + predict(model, tpl, seq.faces, other))[:T]
+            mism = (tpl[None] + predict(model, tpl, faces, other))[:T]
             outs = {"model": pred, "static": np.repeat(tpl[None], T, 0), "time_mean": np.repeat(pred.mean(0, keepdims=True), T, 0),
                     "mismatched_audio": mism}
             g = res.setdefault(fam, {"sequences": 0, "frames": 0, **{b: {"lve": 0.0, "mve": 0.0, "fdd": 0.0} for b in outs},
