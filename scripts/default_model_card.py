@@ -81,8 +81,8 @@ def targets(q: dict) -> list[dict]:
         ratios[worst] <= th["lve_vs_best_baseline"], f"{_f(ratios[worst] - th['lve_vs_best_baseline'])} over")
     mve = {f: r["model"]["mve_mm"] / r["static"]["mve_mm"] for f, r in fams.items()}
     worst = max(mve, key=mve.get)
-    add("procedural: MVE below the static face, every family", f"worst {_f(mve[worst])}x static ({worst})", "< 1.00x",
-        mve[worst] < 1.0, f"{_f(mve[worst] - 1.0)}x over")
+    add("procedural: MVE below the static face, every family", f"worst {_f(mve[worst], 3)}x static ({worst})", "< 1.000x",
+        mve[worst] < 1.0, f"{_f(mve[worst] - 1.0, 3)}x over")
     gs = {f: r["gap_std_ratio"] for f, r in fams.items()}
     worst = min(gs, key=gs.get)
     add("procedural: predicted / true lip-gap std, every family", f"worst {_f(gs[worst])} ({worst})",
@@ -167,11 +167,12 @@ def _lipsync_table(q: dict) -> list[str]:
 def _cut_sentence(q: dict) -> str:
     """What cutting a closed mouth open does, on the real meshes it applies to (empty when none)."""
     cuts = q.get("mouth_cut", {})
-    parts = [f"{mesh}: {_f(q['real_speech'][mesh]['pooled']['model']['opening_mm'])} mm, "
-             f"{_f(c['without_cut']['model']['opening_mm'])} mm without the cut ({c['cut']['width_mm']:.0f} mm cut)"
+    parts = [f"{mesh}, a {c['cut']['width_mm']:.0f} mm cut: open-vowel opening "
+             f"{_f(q['real_speech'][mesh]['pooled']['model']['opening_mm'])} mm, "
+             f"{_f(c['without_cut']['model']['opening_mm'])} mm without the cut"
              for mesh, c in cuts.items()]
     return ("Meshes without a mouth opening are cut open along the lip contact line for the model, as `scantalk animate` "
-            "does (open-vowel opening " + "; ".join(parts) + ").") if parts else ""
+            "does (" + "; ".join(parts) + ").") if parts else ""
 
 
 def _stillness_table(q: dict) -> list[str]:
