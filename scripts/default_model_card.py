@@ -210,7 +210,22 @@ def _reading(q: dict) -> str:
             "fewer than the paper's 200 epochs, on top of the previous default model; " + (trend + "; " if trend else "")
             + "and it learns from synthetic speech (espeak-ng voices) and procedural motion only, while the real-speech "
             "scores use recorded voices.")
+    sealed = _sealed_sentence(q)
+    if sealed:
+        parts.append(sealed)
     return " ".join(parts)
+
+
+def _sealed_sentence(q: dict) -> str:
+    """How much less the test faces open with their mouth slit zipped shut (empty without sealed families)."""
+    fams = {**q["procedural"].get("test_seen_topology", {}), **q["procedural"].get("test_unseen_topology", {})}
+    pairs = [(u, s) for u, s in UNSEEN_PAIRS.items() if u.endswith("/sealed") and u in fams and s in fams]
+    if not pairs:
+        return ""
+    spread = ", ".join(f"{s} {_f(fams[s]['gap_std_ratio'])} -> {_f(fams[u]['gap_std_ratio'])}" for u, s in pairs)
+    return ("Every training face has a mouth slit, and the model opens a mouth mostly through it: with the slit of the "
+            f"test faces zipped shut, the predicted / true lip-gap spread falls ({spread}); `scantalk animate` "
+            "cuts a closed mouth open for the model, but only where it finds a level lip contact line.")
 
 
 def card_markdown(q: dict, config: dict) -> str:
