@@ -8,6 +8,7 @@ region finder (evaluation masks) and the procedural rig share:
   ICP against the reference face), with a confidence; the landmark fit;
 * :mod:`.features`: nose tip, face-likeness, the mouth (opening loop, landmarks or the lip
   contact line), in the model frame;
+* :mod:`.cut`: a closed mouth cut open along its lip contact line, for the model's input only;
 * :mod:`.reference`: the reference face (our own procedural head), :mod:`.surface`: sampling.
 
 Boundary loops have one meaning everywhere: :func:`scantalk.geometry.topology.boundary_loops`.
