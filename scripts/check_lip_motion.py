@@ -38,7 +38,7 @@ def main() -> int:
         seq = ds[idx[name]]
         tpl = seq.template.astype(np.float64)
         lips = lip_vertices(tpl, seq.faces)
-        pred = tpl[None] + ev.predict(model, tpl, seq.faces, seq.audio)
+        pred = tpl[None] + ev.predict(model, tpl, seq.faces, seq.audio, cut=ev.model_input(tpl, seq.faces))
         T = min(len(pred), len(seq.vertices))
         gp = lip_gap(pred[:T], lips.upper, lips.lower) * 1000
         gt = lip_gap(seq.vertices[:T], lips.upper, lips.lower) * 1000

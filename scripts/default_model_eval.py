@@ -57,20 +57,25 @@ LONG_CLIPS = {
 }
 
 
+def model_input(template: np.ndarray, faces: np.ndarray, mouth_cut: bool = True):
+    """The mouth cut ``scantalk animate`` makes on this model-frame face (None: the face as it is;
+    ``mouth_cut=False``: as ``--no-mouth-cut``)."""
+    from scantalk.geometry.face.cut import cut_mouth_open
+
+    return cut_mouth_open(np.asarray(template, np.float64), faces) if mouth_cut else None
+
+
 def predict(model, template: np.ndarray, faces: np.ndarray, waveform: np.ndarray, fps: float = FPS,
-            mouth_cut: bool = True) -> np.ndarray:
-    """(T, V, 3) model-frame displacements (metres), as ``scantalk animate`` computes them
-    (``mouth_cut=False``: as ``--no-mouth-cut``)."""
+            cut=None) -> np.ndarray:
+    """(T, V, 3) model-frame displacements (metres), as ``scantalk animate`` computes them; ``cut``:
+    the face's :func:`model_input` (computed once per face by the caller)."""
     try:
         from scantalk.nn.inference import predict_displacements
     except ImportError:
         from scantalk.animate import predict_displacements
-    from scantalk.geometry.face.cut import cut_mouth_open
 
-    template = np.asarray(template, np.float64)
-    cut = cut_mouth_open(template, faces) if mouth_cut else None  # a closed mouth is cut open, as animate does
     if cut is None:
-        disp, _ = predict_displacements(model, template, faces, waveform, fps)
+        disp, _ = predict_displacements(model, np.asarray(template, np.float64), faces, waveform, fps)
     else:
         disp = cut.merge(predict_displacements(model, cut.vertices, cut.faces, waveform, fps)[0])
     return np.asarray(disp, dtype=np.float64)
@@ -138,12 +143,13 @@ def real_speech(model, shared: Path, *, log=print, mouth_cut: bool = True, only:
         rig = FaceRig.build(mesh)
         lips = lip_vertices(mesh.vertices, mesh.faces, kind)
         reg = regions(mesh, rig, lips)
+        cut = model_input(mesh.vertices, mesh.faces, mouth_cut)
         clips = {"all": {**SHORT_CLIPS, **LONG_CLIPS}, "short": SHORT_CLIPS}[which]
         gaps, phones_of, still = {}, {}, {}
         for clip, fname in clips.items():
             phones = read_phone_alignment(audio_dir / "alignments" / f"{clip}.tsv")
             wav = load_audio(audio_dir / fname, SAMPLE_RATE)
-            disp = predict(model, mesh.vertices, mesh.faces, wav, mouth_cut=mouth_cut)
+            disp = predict(model, mesh.vertices, mesh.faces, wav, cut=cut)
             gaps[clip] = lip_gap(mesh.vertices[None] + disp, lips.upper, lips.lower)
             phones_of[clip] = phones
             still[clip] = stillness(disp, phones, reg)
@@ -188,12 +194,10 @@ def real_speech(model, shared: Path, *, log=print, mouth_cut: bool = True, only:
 def mouth_cut_effect(model, shared: Path, *, log=print) -> dict:
     """On the real meshes that ``scantalk animate`` cuts open (no mouth opening, a level lip contact
     line), the pooled real-speech scores without the cut (``--no-mouth-cut``) and the cut's size."""
-    from scantalk.geometry.face.cut import cut_mouth_open
-
     out: dict = {}
     for label, rel, *_ in REAL_MESHES:
         mesh = model_frame_mesh(shared / "data" / "meshes" / rel)
-        cut = cut_mouth_open(mesh.vertices, mesh.faces)
+        cut = model_input(mesh.vertices, mesh.faces)
         if cut is not None:
             plain = real_speech(model, shared, log=log, mouth_cut=False, only=(label,))[label]
             out[label] = {"cut": cut.to_dict(), "without_cut": plain["pooled"]}
@@ -243,21 +247,26 @@ def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
         audio_pool = [ds[index[n]].audio for _, n in chosen[:8]]
         res: dict = {}
         masks: dict = {}
+        inputs: dict = {}  # (topology, sealed) -> (faces, mouth cut), once per face
         for k, (fam, n) in enumerate(chosen):
             seq = ds[index[n]]
             tpl = seq.template.astype(np.float64)
-            faces = seal_mouth(Mesh(tpl, seq.faces)).faces if fam.endswith("/sealed") else seq.faces
+            key = (seq.topology, fam.endswith("/sealed"))
+            if key not in inputs:
+                faces = seal_mouth(Mesh(tpl, seq.faces)).faces if key[1] else seq.faces
+                inputs[key] = (faces, model_input(tpl, faces))
+            faces, cut = inputs[key]
             if seq.topology not in masks:
                 r = find_lip_and_upper_regions(tpl, seq.faces)
                 masks[seq.topology] = (r.lip_idx, r.upper_idx, lip_vertices(tpl, seq.faces))
             lip, up, lips = masks[seq.topology]
             gt = seq.vertices.astype(np.float64)
-            pred = tpl[None] + predict(model, tpl, faces, seq.audio)
+            pred = tpl[None] + predict(model, tpl, faces, seq.audio, cut=cut)
             T = min(len(pred), len(gt))
             pred, gt = pred[:T], gt[:T]
             other = audio_pool[(k + 3) % len(audio_pool)]
             other = np.resize(other, seq.audio.shape[0]).astype(np.float32)  # tiles / crops
-            mism = (tpl[None] + predict(model, tpl, faces, other))[:T]
+            mism = (tpl[None] + predict(model, tpl, faces, other, cut=cut))[:T]
             outs = {"model": pred, "static": np.repeat(tpl[None], T, 0), "time_mean": np.repeat(pred.mean(0, keepdims=True), T, 0),
                     "mismatched_audio": mism}
             g = res.setdefault(fam, {"sequences": 0, "frames": 0, **{b: {"lve": 0.0, "mve": 0.0, "fdd": 0.0} for b in outs},
@@ -313,13 +322,14 @@ def speed(models: dict[str, object], shared: Path, repeats: int = 1) -> dict:
     wav = load_audio(shared / "data" / "audio" / "voca_test_sentence.wav", SAMPLE_RATE)
     seconds = wav.shape[0] / SAMPLE_RATE
     out: dict = {"audio_s": seconds, "load_average": list(os.getloadavg())}
+    cut = model_input(mesh.vertices, mesh.faces)
     for model in models.values():
-        predict(model, mesh.vertices, mesh.faces, wav)  # warm-up (operators cached)
+        predict(model, mesh.vertices, mesh.faces, wav, cut=cut)  # warm-up (operators cached)
     ts: dict[str, list[float]] = {name: [] for name in models}
     for _ in range(repeats):  # interleaved: the model timed first in a row was measured slower
         for name, model in models.items():
             t0 = time.perf_counter()
-            predict(model, mesh.vertices, mesh.faces, wav)
+            predict(model, mesh.vertices, mesh.faces, wav, cut=cut)
             ts[name].append(time.perf_counter() - t0)
     for name in models:
         out[name] = {"seconds": min(ts[name]), "realtime_factor": min(ts[name]) / seconds}

@@ -73,8 +73,9 @@ def _landmark_points(mesh: Any, landmarks: np.ndarray | None) -> np.ndarray | No
 
 
 def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, alignment: Any,
-                 warnings: list[str]) -> dict[str, Any]:
-    """Nose, mouth and the face's centre and radius in the user's frame (the video frames it)."""
+                 warnings: list[str], mouth_cut: bool = True) -> tuple[dict[str, Any], MouthCut | None]:
+    """Nose, mouth and the face's centre and radius in the user's frame (the video frames it), and
+    the cut that opens a closed mouth for the model (``mouth_cut``; None when not needed or not found)."""
 
     likeness = face_likeness(model_vertices)
     if not likeness["looks_like_face"]:
@@ -89,19 +90,24 @@ def _face_report(name: str, model_vertices: np.ndarray, faces: np.ndarray, align
         mouth = locate_mouth(model_vertices, faces, name=name)
     except MeshError as exc:
         out["mouth"] = None
-        warnings.append(f"no mouth opening found ({exc}): the lips will move but cannot part")
+        why = f"no mouth opening found ({exc})"
         centre = nose + np.array([0.0, -0.01, -0.03])
     else:
         out["mouth"] = {"method": mouth.method, "has_opening": mouth.has_opening,
                         "centre_model": mouth.lip_contact.tolist(), "half_width_m": mouth.half_width}
-        if not mouth.has_opening:
-            warnings.append(f"{name}: no mouth opening found (lips found by {mouth.method}): the lips will move "
-                            "but cannot part")
+        why = f"{name}: no mouth opening found (lips found by {mouth.method})"
         centre = 0.5 * (nose + mouth.lip_contact) + np.array([0.0, 0.01, -0.03])
     out["mouth_opening"] = bool(out["mouth"] and out["mouth"]["has_opening"])
+    cut = cut_mouth_open(model_vertices, faces) if mouth_cut and not out["mouth_opening"] else None
+    out["mouth_cut"] = cut.to_dict() if cut is not None else None
+    if cut is not None:
+        warnings.append(f"{name}: no mouth opening; the model sees it cut open {cut.describe()} "
+                        "(--no-mouth-cut feeds the mesh as it is)")
+    elif not out["mouth_opening"]:
+        warnings.append(f"{why}: the lips will move but cannot part")
     # the face: a sphere of 13 cm around the point between nose and mouth, in the user's frame
     out["focus"] = {"centre": alignment.to_user(centre).tolist(), "radius": 0.13 / alignment.scale}
-    return out
+    return out, cut
 
 
 @dataclass
@@ -218,16 +224,10 @@ def prepare_face(
     template = align.alignment.to_model(work.vertices)
     warnings = report.setdefault("warnings", [])
     warnings.extend(align.warnings)
-    report["face"] = _face_report(user_mesh.name, template, work.faces, align.alignment, warnings)
+    report["face"], cut = _face_report(user_mesh.name, template, work.faces, align.alignment, warnings, mouth_cut)
     report["face_check"] = {k: report["face"][k] for k in ("nose_prominence_m", "looks_like_face")}
     report["mouth_opening"] = report["face"]["mouth_opening"]
-    cut = cut_mouth_open(template, work.faces) if mouth_cut and not report["mouth_opening"] else None
-    report["mouth_cut"] = cut.to_dict() if cut is not None else None
-    if cut is not None:  # the model sees an opening after all: say what was done instead
-        warnings[:] = [w for w in warnings if not w.endswith("cannot part")]
-        warnings.append(f"{user_mesh.name}: no mouth opening; the model sees it cut open along the lip contact line "
-                        f"({cut.to_dict()['width_mm']:.0f} mm); your mesh keeps its faces, so the lips stretch apart "
-                        "but do not separate (--no-mouth-cut feeds the mesh as it is)")
+    report["mouth_cut"] = report["face"]["mouth_cut"]
     for w in warnings:
         log.warning(w)
     return PreparedFace(user_mesh=user_mesh, work=work, template=template, align=align, fixed=fixed, report=report,

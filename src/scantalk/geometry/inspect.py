@@ -171,8 +171,7 @@ def inspect_mesh(mesh: Mesh, *, repair: bool = True) -> dict[str, Any]:
         cut = cut_mouth_open(model, f) if not info["mouth_opening"]["likely"] else None
         info["mouth_cut"] = cut.to_dict() if cut is not None else None
         if cut is not None:
-            warnings.append(f"no mouth opening found: animate cuts it open along the lip contact line for the model "
-                            f"({cut.to_dict()['width_mm']:.0f} mm); the lips stretch apart but do not separate")
+            warnings.append(f"no mouth opening found: animate cuts it open {cut.describe()}")
         elif not info["mouth_opening"]["likely"]:
             warnings.append("no mouth opening found: the lips can move but not part")
     if mesh.is_point_cloud and finite and mesh.num_vertices >= 20:

@@ -226,6 +226,7 @@ def seal_mouth(mesh: Mesh, loop: np.ndarray | None = None) -> Mesh:
         MeshError: no mouth opening is found, or most of the strip would make edges non-manifold.
     """
     from scantalk.geometry.face.features import mouth_opening_loop
+
     v, f = mesh.vertices, np.asarray(mesh.faces, dtype=np.int64)
     if loop is None:
         loop = mouth_opening_loop(v, f)
@@ -257,6 +258,7 @@ def seal_mouth(mesh: Mesh, loop: np.ndarray | None = None) -> Mesh:
     # whose edge the mesh already uses twice (decimated corners where the lips are joined by a
     # chord): a pinhole stays there rather than a non-manifold edge
     half = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
+    half = half[np.isin(half, loop).all(axis=1)]  # only edges between opening vertices can clash
     existing = {(int(a), int(b)) for a, b in half}
     uses: dict[tuple[int, int], int] = {}
     for a, b in half:

@@ -54,6 +54,11 @@ class MouthCut:
         out[..., self.source, :] = 0.5 * (out[..., self.source, :] + d[..., self.num_vertices:, :])
         return out
 
+    def describe(self) -> str:
+        """What the cut does, for messages (after a verb such as "cut it open")."""
+        return (f"along the lip contact line for the model ({1000.0 * float(np.ptp(self.vertices[self.path, 0])):.0f} mm); "
+                "the lips stretch apart but do not separate")
+
     def to_dict(self) -> dict:
         return {"duplicated_vertices": int(self.source.size), "path_vertices": int(self.path.size),
                 "width_mm": round(1000.0 * float(np.ptp(self.vertices[self.path, 0])), 1)}
@@ -109,8 +114,9 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     inner = path[1:-1]
     order = np.argsort(v[path, 0], kind="stable")
     centroid = v[f].mean(axis=1)
-    below = np.isin(f, inner).any(axis=1) & (centroid[:, 1] < np.interp(centroid[:, 0], v[path[order], 0], v[path[order], 1]))
-    above = np.isin(f, inner).any(axis=1) & ~below
+    touches = np.isin(f, inner).any(axis=1)
+    below = touches & (centroid[:, 1] < np.interp(centroid[:, 0], v[path[order], 0], v[path[order], 1]))
+    above = touches & ~below
     # a path vertex is split only where faces lie on both sides of it (else the copy would be unused)
     on_below = np.zeros(len(v), bool)
     on_above = np.zeros(len(v), bool)
