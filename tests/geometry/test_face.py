@@ -222,3 +222,69 @@ def test_a_mirror_plane_seeded_off_is_refined_to_the_true_one(tilt_deg):
     seed_n = Rotation.from_rotvec(np.radians(tilt_deg) * r @ np.array([0.0, 0.6, 0.8])).apply(true_n)
     n, _ = _refine_plane(x, cKDTree(x), seed_n, float(np.median(x @ seed_n)))
     assert np.degrees(np.arccos(min(1.0, abs(float(n @ true_n))))) < 3.0
+
+
+@pytest.mark.parametrize("upside_down", [False, True])
+def test_the_turn_sweep_recovers_a_pose_the_profile_match_turned_wrong(upside_down):
+    # a full Multiface head: the profile match's best hypotheses were all turned 20-160 degrees
+    # about the mirror plane's normal, and the right pose was never refined; the sweep turns the
+    # best on-plane hypothesis through the full circle, as it is and upside down
+    from scipy.spatial import cKDTree
+
+    from scantalk.geometry.face.pose import _sweep, _turn
+    from scantalk.geometry.face.surface import sample_surface
+
+    head = procedural_head(seed=2, resolution=2500)
+    r = Rotation.random(random_state=4).as_matrix()
+    pts, _ = sample_surface(head.vertices @ r.T, head.faces, 4000, seed=0)
+    c0 = pts.mean(0)
+    r0 = float(np.sqrt(np.mean(np.sum((pts - c0) ** 2, axis=1))))
+    x = (pts - c0) / r0
+    truth = r.T  # model = r.T @ user, so z = r0 * r.T @ x + r.T @ c0
+    wrong = _turn("x", 90.0) @ (_turn("z", 180.0) if upside_down else np.eye(3)) @ truth
+    base = (1.0, r0, wrong, truth @ c0, "test")
+    swept = sorted(_sweep(x, cKDTree(x), base), key=lambda q: q[0])
+    assert len(swept) == 23  # 12 turns x (as is, upside down), less the base itself
+    assert rotation_angle_deg(base[2], truth) > 80.0
+    assert rotation_angle_deg(swept[0][2], truth) < 10.0
+
+
+def test_a_face_like_fit_at_zero_confidence_beats_axes_that_fit_clearly_worse():
+    # full Multiface heads fit right with 54 % of the reference face within 6 mm, under the
+    # confidence ramp: they were left in whatever axes they arrived in
+    from scantalk.geometry.align import _fit_beats_axes
+    from scantalk.geometry.face import PoseFit
+
+    def fit(confidence: float = 0.0, inliers: float = 0.54, nose_mm: float = 37.0, gap_mm: float = 15.0) -> PoseFit:
+        return PoseFit(1.0, np.eye(3), np.zeros(3), confidence, inliers, 1.0, 0.0, 0.01, "test",
+                       details={"nose_prominence_mm": nose_mm, "upright_gap_mm": gap_mm})
+
+    assert _fit_beats_axes(fit())
+    assert _fit_beats_axes(fit(confidence=0.2, inliers=0.3, nose_mm=5.0))  # unsure but above zero
+    assert not _fit_beats_axes(fit(gap_mm=0.2))  # the file's own axes fit about as well: keep them
+    assert not _fit_beats_axes(fit(inliers=0.45))  # under half the reference face: not a face fit
+    assert not _fit_beats_axes(fit(nose_mm=8.0))  # no nose standing out: a dome, the back of a head
+
+
+def test_a_multiface_like_head_in_any_pose_is_rotated_by_a_zero_confidence_face_fit(monkeypatch):
+    # the pipeline's decision, end to end: a face-like fit with zero confidence is used (reported
+    # unsure) rather than the random axes the mesh arrived in
+    import scantalk.geometry.align as align_mod
+    from scantalk.geometry.face import PoseFit
+    from scantalk.geometry.face import estimate_pose as real_estimate_pose
+
+    head = procedural_head(seed=1, resolution=2500)
+    r = Rotation.random(random_state=8).as_matrix()
+    user = head.vertices @ r.T
+
+    def zero_confidence(v, f=None, **kw):
+        real = real_estimate_pose(v, f, **kw)
+        details = {**real.details, "nose_prominence_mm": 30.0}
+        return PoseFit(real.scale, real.rotation, real.translation, 0.0, 0.54, real.residual_mm, real.margin,
+                       real.symmetry, real.method, details=details)
+
+    monkeypatch.setattr(align_mod, "estimate_pose", zero_confidence)
+    res = estimate_alignment(user, head.faces)
+    assert not res.confident
+    assert res.method.endswith("(unsure)") and not res.method.startswith("axes")
+    assert rotation_angle_deg(res.alignment.rotation, r.T) < 10.0

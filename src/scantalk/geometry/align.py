@@ -16,7 +16,8 @@ Per-vertex displacements map back to the user's frame with ``R.T @ d / scale``.
 3. the **pose fit** from the geometry alone (:func:`scantalk.geometry.face.estimate_pose`: symmetry
    plane, profile search and ICP with scale against our procedural reference face), used when its
    confidence reaches :data:`~scantalk.geometry.face.CONFIDENCE_THRESHOLD` (or, reported as unsure,
-   when it reaches :data:`UNSURE_FIT_MIN` and the mesh's own axes fit clearly worse; or, trusted, when an
+   when it reaches :data:`UNSURE_FIT_MIN`, or is face-like at zero confidence, and the mesh's own axes fit
+   clearly worse; or, trusted, when an
    unsure but face-like fit lands within 15 degrees of the file's own axes: the two cues agree). A fitted rotation within
    15 degrees of an axis-aligned one is snapped to it (files are usually axis-aligned, and captured faces
    differ from the one procedural reference face by up to ~12 degrees of pitch: registered Multiface
@@ -75,6 +76,10 @@ _AXIS_ROTATIONS = list(np.rint(Rotation.create_group("O").as_matrix()))
 #: by at least _UPRIGHT_GAP_MM (truncated cost): keeping the axes is then the worse bet
 UNSURE_FIT_MIN = 0.01
 _UPRIGHT_GAP_MM = 0.5
+#: ... or, at zero confidence, when at least this share of the reference face lies within 6 mm and
+#: the nose stands out (_CONFIRM_NOSE_MM): full Multiface heads fit right with 0.54 (under the
+#: confidence ramp) and were left in the axes they arrived in
+_USABLE_INLIERS = 0.5
 #: an unsure fit near the file's own axes confirms them with at least this inlier share and nose (mm)
 _CONFIRM_INLIERS = 0.6
 _CONFIRM_NOSE_MM = 15.0
@@ -316,7 +321,7 @@ def estimate_alignment(
                          f"{_SNAP_DEG:g} degrees: the mesh is taken as upright")
             res = _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
             return replace(res, method=fit.method + " (agrees with the file's axes)")
-        if fit.confidence >= UNSURE_FIT_MIN and fit.details.get("upright_gap_mm", 0.0) >= _UPRIGHT_GAP_MM:
+        if _fit_beats_axes(fit):
             # unsure, but the mesh's own axes fit clearly worse than the best fit: the fit is the
             # better bet (still reported as unsure, with the flags that fix it)
             res = _from_fit(v, fit, given, extent_unit, recentre, steps, warnings)
@@ -337,6 +342,16 @@ def estimate_alignment(
         return AlignmentResult(res.alignment, res.units, False, res.steps, res.warnings,
                                confidence=fit.confidence, method="axes (pose fit unsure)", pose=fit.to_dict())
     return res
+
+
+def _fit_beats_axes(fit: PoseFit) -> bool:
+    """True when an unsure fit is still the better bet than the file's own axes: those fit worse by
+    :data:`_UPRIGHT_GAP_MM` (truncated cost), and the fit is a face: a confidence of at least
+    :data:`UNSURE_FIT_MIN`, or :data:`_USABLE_INLIERS` of the reference face within 6 mm and a nose
+    standing out by :data:`_CONFIRM_NOSE_MM`."""
+    face_like = fit.confidence >= UNSURE_FIT_MIN or (
+        fit.inliers >= _USABLE_INLIERS and float(fit.details.get("nose_prominence_mm", 0.0)) >= _CONFIRM_NOSE_MM)
+    return face_like and float(fit.details.get("upright_gap_mm", 0.0)) >= _UPRIGHT_GAP_MM
 
 
 def _confirms_file_axes(fit: PoseFit, extent_unit: UnitsGuess) -> bool:

@@ -13,11 +13,15 @@ of the surface normalised to unit RMS radius (so nothing depends on the units):
 2. **profile search**: the surface's section by each plane is matched in 2D against the
    reference face's mid-sagittal profile (nose, lips, chin, forehead) over 36 angles x 2
    mirrorings x 9 scales x every section point as the nose tip, scored on a distance image;
-3. **registration**: the best distinct profile matches (plus the pose the mesh already has, when
+3. **turn sweep**: the plane fixes the face only up to a turn about its normal (and a half turn
+   that puts it upside down); the best hypothesis on the best plane is also tried at every 30
+   degrees of that turn, both ways up, so a wrong profile match cannot hide the right pose (full
+   Multiface heads: the profile's best matches all lay on other planes or turns);
+4. **registration**: the best distinct profile matches and swept turns (plus the pose the mesh already has, when
    it is head-sized in m, cm or mm) are refined by trimmed point-to-plane ICP with scale of the
    reference face (:mod:`.reference`, our procedural head) onto the surface, residuals measured
    in the reference's metres;
-4. **confidence** from the fit: the share of reference points within 4 mm of the surface, the
+5. **confidence** from the fit: the share of reference points within 4 mm of the surface, the
    trimmed residual and the margin over the best fit with a rotation more than 30 degrees away.
 
 Large meshes are sampled (4,000 points), so the cost does not grow with the vertex count
@@ -55,6 +59,7 @@ _CONF_INLIERS = (0.55, 0.85)
 _CONF_MARGIN_M = 0.00125
 _MOUTH_BONUS_M = 0.001  # a mouth opening below the fitted nose counts as this much less cost
 _NOSE_PENALTY_M = 0.0015  # no nose standing out of the cheeks costs this much more
+_SWEEP_STEPS = 12  # turns about the mirror plane's normal tried on the best hypothesis (see _sweep)
 
 
 def _turn(axis: str, deg: float) -> np.ndarray:
@@ -314,7 +319,7 @@ def _reference_tree() -> cKDTree:
     return cKDTree(reference_face().core_points)
 
 
-def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, q: np.ndarray
+def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, q: np.ndarray, back: int = 800
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Point pairs in reference metres, both ways: (surface points z, reference points, their
     normals, is-forward). Forward: each reference point ``q`` and its nearest surface point;
@@ -324,7 +329,7 @@ def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray,
     _, idx = tree.query(y)
     z_f = s * x[idx] @ r.T + t
     _, qi = _reference_tree().query(q)  # q is a subset of the core points: their own normals
-    z_all = s * x[:800] @ r.T + t  # the sample is in random order: its head is a uniform subset
+    z_all = s * x[:back] @ r.T + t  # the sample is in random order: its head is a uniform subset
     inbox = np.all((z_all > _BOX_LO) & (z_all < _BOX_HI), axis=1)
     z_b = z_all[inbox]
     if len(z_b) > len(q):
@@ -366,9 +371,11 @@ def _icp(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, i
     return s, r, t
 
 
-def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray) -> tuple[float, float, float]:
-    """(symmetric truncated mean distance m, forward inlier share, inlier RMS mm) of the fit."""
-    z, qq, _, fwd = _pairs(x, tree, s, r, t, reference_face().core_points)
+def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, every: int = 1
+           ) -> tuple[float, float, float]:
+    """(symmetric truncated mean distance m, forward inlier share, inlier RMS mm) of the fit, on every
+    ``every``-th reference point (and a ``1 / every`` share of the backward pairs)."""
+    z, qq, _, fwd = _pairs(x, tree, s, r, t, reference_face().core_points[::every], back=800 // every)
     d = np.linalg.norm(z - qq, axis=1)
     df, db = d[fwd], d[~fwd]
     inl = df < _INLIER_M
@@ -446,6 +453,13 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         inits.append((s_m, np.eye(3), nose_guess - s_m * front, "kept+icp"))
     coarse = [_coarse(x, tree, s, r, t, method) for s, r, t, method in inits]
     coarse.sort(key=lambda q: q[0])
+    swept: list[tuple] = []
+    if coarse:
+        # the best mirror plane is the reliable cue (1 degree off on full heads whose best profile
+        # match lay on another plane): sweep the best hypothesis that lies on it
+        n0 = planes[0][0] if planes else None
+        on_plane = [q for q in coarse if n0 is not None and abs(q[2][0] @ n0) > np.cos(np.radians(15))]
+        swept = sorted(_sweep(x, tree, on_plane[0] if on_plane else coarse[0]), key=lambda q: q[0])
     # the symmetry plane fixes the face only up to a turn about the model x axis and a half turn
     # that mirrors it (front/back, up/down): start ICP from those variants of the best hypotheses too
     nose = reference_face().nose_tip
@@ -453,8 +467,11 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
         for name, flip in _VARIANTS:
             coarse.append(_coarse(x, tree, s, flip @ r, flip @ (t - nose) + nose, f"{method}+{name}"))
     coarse.sort(key=lambda q: q[0])
+    # the sweep's best distinct turns join the refined set; they do not displace the others
+    chosen = _distinct(coarse, 5)
+    chosen += [h for h in _distinct(swept, 3) if all(rotation_angle_deg(h[2], q[2]) > 10.0 for q in chosen)]
     fits = []
-    for _, s, r, t, method in _distinct(coarse, 5):
+    for _, s, r, t, method in chosen:
         s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
@@ -481,7 +498,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     u, _, vt = np.linalg.svd(r)
     rot = u @ vt
     return PoseFit(float(scale), rot, translation, _confidence(inl, margin, prominence), inl, rms, float(margin), float(sym),
-                   method, candidates=len(coarse), seconds=time.perf_counter() - t0,
+                   method, candidates=len(coarse) + len(swept), seconds=time.perf_counter() - t0,
                    details={"truncated_cost_mm": round(cost * 1000, 3),
                             "nose_prominence_mm": round(prominence * 1000, 2),
                             "upright_gap_mm": round(upright_gap * 1000, 3), "alternatives": len(fits)})
@@ -516,9 +533,27 @@ def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray
     return best, float(margin), prom[bi], float(gap)
 
 
-def _coarse(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, method: str) -> tuple:
-    s, r, t = _icp(x, tree, s, r, t, iters=4, sub=200)
-    return (_score(x, tree, s, r, t)[0], s, r, t, method)
+def _sweep(x: np.ndarray, tree: cKDTree, best: tuple, steps: int = _SWEEP_STEPS) -> list[tuple]:
+    """Coarse fits of the best hypothesis turned about the model x axis (its mirror plane's normal)
+    through the sample's centroid, every ``360 / steps`` degrees, as it is and upside down: the
+    plane fixes the face only up to that turn, and the profile match sometimes picks a wrong one
+    (a full Multiface head: the right pose was then never among the hypotheses)."""
+    _, s, r, t, method = best
+    out = []
+    for k in range(steps):
+        for name, flip in (("", np.eye(3)), ("+upside-down", _turn("z", 180))):
+            if k == 0 and not name:
+                continue
+            turn = _turn("x", 360.0 * k / steps) @ flip
+            out.append(_coarse(x, tree, s, turn @ r, t, f"{method}+sweep{360 * k // steps}{name}", quick=True))
+    return out
+
+
+def _coarse(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, method: str,
+            quick: bool = False) -> tuple:
+    """A few ICP steps and the truncated cost; ``quick`` (the sweep's many turns) on a third of the points."""
+    s, r, t = _icp(x, tree, s, r, t, iters=3 if quick else 4, sub=150 if quick else 200)
+    return (_score(x, tree, s, r, t, every=3 if quick else 1)[0], s, r, t, method)
 
 
 def _distinct(hyps: list[tuple], count: int, min_deg: float = 30.0) -> list[tuple]:
