@@ -1,7 +1,8 @@
 """Pose benchmark: rotation, scale, failure and confident-but-wrong rates of the alignment.
 
     python benchmarks/align.py [--json align.json] [--rotations 50] [--seed 0] [--full] [--jobs 2] [--update-readme]
-    python benchmarks/align.py --seed 1 --cases-only --json cal.json   # the calibration run (no mouth/timing)
+    python benchmarks/align.py --seed 1 --rotations 24 --cases-only --json benchmarks/results/align_calibration_run.json
+    python benchmarks/align_calibrate.py benchmarks/results/align_calibration_run.json --json benchmarks/results/align_calibration.json
     python benchmarks/align.py --cases-only --json a.json && python benchmarks/align.py --checks-into a.json --json a.json
 
 Every mesh in ``../shared/data/meshes`` (registered faces, other topologies, the raw scan, the
@@ -160,11 +161,24 @@ def run_mesh(args: tuple[dict[str, Any], int, int]) -> dict[str, Any]:
                      "fit_rot_err_deg": rotation_angle_deg(np.asarray(pose["rotation"]), r_true) if pose else None,
                      "fit_scale_err": abs(pose["scale"] / s_true - 1.0) if pose else None,
                      "inliers": pose.get("inliers"), "margin_mm": 1000 * pose["margin"] if pose else None,
-                     "nose_prominence_mm": pose.get("nose_prominence_mm")})
+                     "nose_prominence_mm": pose.get("nose_prominence_mm"),
+                     # the fit as a trusted fit would be used: its units' scale error and whether they are
+                     # sure (what `confident` needs besides the fit's confidence), for the calibration
+                     **_if_trusted(pose, user, s_true)})
     return {"name": case["name"], "family": case["family"], "vertices": int(mesh.num_vertices),
             "scale_ref": "known units" if case["s0"] is not None else "self",
             "rotation_ref": "self" if case["frame"] == "fitted" else "known frame", "cases": rows,
             "threshold": CONFIDENCE_THRESHOLD, "loadavg": os.getloadavg()[0]}
+
+
+def _if_trusted(pose: dict[str, Any], user: np.ndarray, s_true: float) -> dict[str, Any]:
+    from scantalk.geometry.align import _fitted_units
+    from scantalk.geometry.face import guess_units
+
+    if not pose:
+        return {"units_sure": None, "trusted_scale_err": None}
+    _, scale, sure = _fitted_units(float(pose["scale"]), guess_units(user))
+    return {"units_sure": bool(sure), "trusted_scale_err": abs(scale / s_true - 1.0)}
 
 
 def mouth_checks() -> list[dict[str, Any]]:

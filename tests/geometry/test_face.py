@@ -172,11 +172,13 @@ def test_a_fitted_scale_that_only_roughly_matches_a_unit_is_reported_as_a_guess(
 
 @pytest.mark.parametrize("relative", ["data/meshes/flame/FLAME_sample.ply", "data/meshes/flame/FLAME_sample_remeshed.ply"])
 def test_an_upright_flame_file_is_trusted_without_a_pose_warning(shared_file, relative):
-    # the fit alone is unsure on FLAME (about 70 % of the reference face within 6 mm), but it lands
-    # within the snap angle of the file's own axes: the CLI must not tell the user to pass --up/--forward
+    # the fit alone can be unsure on FLAME (about 70 % of the reference face within 6 mm); then it lands
+    # within the snap angle of the file's own axes: either way the CLI must not tell the user to pass
+    # --up/--forward
     mesh = read_mesh(shared_file(relative))
     res = estimate_alignment(mesh.vertices, mesh.faces)
-    assert res.confident and "agrees with the file's axes" in res.method
+    assert res.confident
+    assert res.confidence >= CONFIDENCE_THRESHOLD or "agrees with the file's axes" in res.method
     assert not res.warnings
     np.testing.assert_allclose(res.alignment.rotation, np.eye(3), atol=1e-9)
 
