@@ -26,8 +26,11 @@ from pathlib import Path
 
 import numpy as np
 
-ROT_TOL_DEG, SCALE_TOL = 10.0, 0.10
-THRESHOLD = 0.5
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from align import ROT_TOL_DEG, SCALE_TOL  # the pose benchmark's bounds
+
+from scantalk.geometry.face import CONFIDENCE_THRESHOLD, pose
+
 MAX_CONFIDENT_WRONG = 0.005
 GRID_LO = np.round(np.arange(0.40, 0.81, 0.025), 3)
 GRID_HI = np.round(np.arange(0.60, 0.96, 0.025), 3)
@@ -51,14 +54,12 @@ def load_cases(path: Path) -> dict[str, np.ndarray]:
 
 def confidence(cases: dict[str, np.ndarray], lo: float, hi: float, margin_mm: float) -> np.ndarray:
     """The pose fit's confidence of every case under the ramps (lo, hi, margin_mm)."""
-    a = np.clip((cases["inliers"] - lo) / (hi - lo), 0.0, 1.0)
-    b = np.clip(cases["margin_mm"] / margin_mm, 0.0, 1.0)
-    c = np.clip((cases["nose_mm"] - 10.0) / 10.0, 0.0, 1.0)
-    return a * b * c
+    return pose._confidence(cases["inliers"], cases["margin_mm"] / 1000.0, cases["nose_mm"] / 1000.0,
+                            inlier_ramp=(lo, hi), margin_m=margin_mm / 1000.0)
 
 
 def score(cases: dict[str, np.ndarray], lo: float, hi: float, margin_mm: float) -> dict[str, float]:
-    confident = (confidence(cases, lo, hi, margin_mm) >= THRESHOLD) & cases["sure"]
+    confident = (confidence(cases, lo, hi, margin_mm) >= CONFIDENCE_THRESHOLD) & cases["sure"]
     right = cases["right"]
     return {"lo": float(lo), "hi": float(hi), "margin_mm": float(margin_mm),
             "confident_wrong_rate": float((confident & ~right).mean()),
@@ -82,9 +83,6 @@ def main() -> int:
     ap.add_argument("run", type=Path, help="a benchmarks/align.py JSON (the calibration seed)")
     ap.add_argument("--json", type=Path, default=None)
     a = ap.parse_args()
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src"))
-    from scantalk.geometry.face import pose
-
     cases = load_cases(a.run)
     best, grid = calibrate(cases)
     current = score(cases, pose._CONF_INLIERS[0], pose._CONF_INLIERS[1], 1000 * pose._CONF_MARGIN_M)
@@ -96,8 +94,8 @@ def main() -> int:
               f"{100 * g['confident_wrong_rate']:.2f} % | {100 * g['right_confident_share']:.1f} % | "
               f"{100 * g['confident_rate']:.1f} % |")
     if a.json:
-        a.json.write_text(json.dumps({"run": str(a.run), "cases": int(len(cases["right"])),
-                                      "max_confident_wrong": MAX_CONFIDENT_WRONG, "threshold": THRESHOLD,
+        a.json.write_text(json.dumps({"run": str(a.run), "cases": len(cases["right"]),
+                                      "max_confident_wrong": MAX_CONFIDENT_WRONG, "threshold": CONFIDENCE_THRESHOLD,
                                       "in_the_code": current, "calibrated": best, "grid_points": len(grid)},
                                      indent=1) + "\n")
     return 0

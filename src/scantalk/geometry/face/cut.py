@@ -54,14 +54,18 @@ class MouthCut:
         out[..., self.source, :] = 0.5 * (out[..., self.source, :] + d[..., self.num_vertices:, :])
         return out
 
+    @property
+    def width_mm(self) -> float:
+        """Left-to-right extent of the cut (mm)."""
+        return 1000.0 * float(np.ptp(self.vertices[self.path, 0]))
+
     def describe(self) -> str:
         """What the cut does, for messages (after a verb such as "cut it open")."""
-        return (f"along the lip contact line for the model ({1000.0 * float(np.ptp(self.vertices[self.path, 0])):.0f} mm); "
-                "the lips stretch apart but do not separate")
+        return f"along the lip contact line for the model ({self.width_mm:.0f} mm); the lips stretch apart but do not separate"
 
     def to_dict(self) -> dict:
         return {"duplicated_vertices": int(self.source.size), "path_vertices": int(self.path.size),
-                "width_mm": round(1000.0 * float(np.ptp(self.vertices[self.path, 0])), 1)}
+                "width_mm": round(self.width_mm, 1)}
 
 
 def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:

@@ -49,6 +49,7 @@ __all__ = ["CONFIDENCE_THRESHOLD", "PoseFit", "estimate_pose", "fit_landmarks", 
 #: below this the CLI says the pose is unsure and suggests --up/--forward, --landmarks, --transform
 CONFIDENCE_THRESHOLD = 0.5
 _SAMPLES = 4000
+_BACK_SAMPLES = 800  # sample points (a uniform subset: the sample is in random order) for the backward pairs
 _INLIER_M = 0.006      # a reference point within 6 mm of the surface is an inlier
 _TRUNC_M = 0.015       # residuals are truncated here when scoring (m, reference frame)
 _PROFILE_TRUNC_M = 0.006
@@ -319,7 +320,7 @@ def _reference_tree() -> cKDTree:
     return cKDTree(reference_face().core_points)
 
 
-def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, q: np.ndarray, back: int = 800
+def _pairs(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray, q: np.ndarray, back: int = _BACK_SAMPLES
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Point pairs in reference metres, both ways: (surface points z, reference points, their
     normals, is-forward). Forward: each reference point ``q`` and its nearest surface point;
@@ -375,7 +376,7 @@ def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray,
            ) -> tuple[float, float, float]:
     """(symmetric truncated mean distance m, forward inlier share, inlier RMS mm) of the fit, on every
     ``every``-th reference point (and a ``1 / every`` share of the backward pairs)."""
-    z, qq, _, fwd = _pairs(x, tree, s, r, t, reference_face().core_points[::every], back=800 // every)
+    z, qq, _, fwd = _pairs(x, tree, s, r, t, reference_face().core_points[::every], back=_BACK_SAMPLES // every)
     d = np.linalg.norm(z - qq, axis=1)
     df, db = d[fwd], d[~fwd]
     inl = df < _INLIER_M
@@ -391,12 +392,14 @@ def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, loops: list[np.ndarray],
     return mouth_opening_loop(model, f, reference_face().nose_tip, loops=loops) is not None
 
 
-def _confidence(inliers: float, margin: float, prominence: float) -> float:
-    """0-1 from the inlier share, the margin over the best distinct alternative and the nose."""
-    a = np.clip((inliers - _CONF_INLIERS[0]) / (_CONF_INLIERS[1] - _CONF_INLIERS[0]), 0.0, 1.0)
-    b = np.clip(margin / _CONF_MARGIN_M, 0.0, 1.0)
-    c = np.clip((prominence - 0.01) / 0.01, 0.0, 1.0)
-    return float(a * b * c)
+def _confidence(inliers: float | np.ndarray, margin: float | np.ndarray, prominence: float | np.ndarray, *,
+                inlier_ramp: tuple[float, float] = _CONF_INLIERS, margin_m: float = _CONF_MARGIN_M) -> np.ndarray:
+    """0-1 from the inlier share, the margin (m) over the best distinct alternative and the nose (m);
+    elementwise on arrays (the calibration, ``benchmarks/align_calibrate.py``, tries other ramps)."""
+    a = np.clip((np.asarray(inliers) - inlier_ramp[0]) / (inlier_ramp[1] - inlier_ramp[0]), 0.0, 1.0)
+    b = np.clip(np.asarray(margin) / margin_m, 0.0, 1.0)
+    c = np.clip((np.asarray(prominence) - 0.01) / 0.01, 0.0, 1.0)
+    return a * b * c
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -457,8 +460,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     if coarse:
         # the best mirror plane is the reliable cue (1 degree off on full heads whose best profile
         # match lay on another plane): sweep the best hypothesis that lies on it
-        n0 = planes[0][0] if planes else None
-        on_plane = [q for q in coarse if n0 is not None and abs(q[2][0] @ n0) > np.cos(np.radians(15))]
+        on_plane = [q for q in coarse if planes and abs(q[2][0] @ planes[0][0]) > np.cos(np.radians(15))]
         swept = sorted(_sweep(x, tree, on_plane[0] if on_plane else coarse[0]), key=lambda q: q[0])
     # the symmetry plane fixes the face only up to a turn about the model x axis and a half turn
     # that mirrors it (front/back, up/down): start ICP from those variants of the best hypotheses too
@@ -497,7 +499,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     sym = planes[0][2] if planes else 1.0
     u, _, vt = np.linalg.svd(r)
     rot = u @ vt
-    return PoseFit(float(scale), rot, translation, _confidence(inl, margin, prominence), inl, rms, float(margin), float(sym),
+    return PoseFit(float(scale), rot, translation, float(_confidence(inl, margin, prominence)), inl, rms, float(margin), float(sym),
                    method, candidates=len(coarse) + len(swept), seconds=time.perf_counter() - t0,
                    details={"truncated_cost_mm": round(cost * 1000, 3),
                             "nose_prominence_mm": round(prominence * 1000, 2),
