@@ -40,6 +40,56 @@ def test_a_closed_mouth_is_cut_along_the_lip_line_into_an_opening(closed):
     assert v[f[moved]].mean(axis=(0, 1))[1] < v[cut.path, 1].mean()
 
 
+
+def test_the_lip_line_follows_one_groove_across_the_mouth(closed):
+    """The chin's and the nose's grooves lie in the same strips; the line keeps the lips' in every one."""
+    from scantalk.geometry.face.features import lip_line, nose_tip
+
+    v, f = closed.vertices, closed.faces
+    line = lip_line(v, nose_tip(v), f)
+    assert line is not None and len(line) >= 9
+    assert float(np.ptp(v[line, 1])) < 0.002 and float(np.ptp(v[line, 0])) > 0.04
+
+
+def test_a_zipped_slit_is_cut_open_where_it_was():
+    """A slit face with its slit sealed (the topology of a remesh or a scan) is cut along the old slit."""
+    from scantalk.data.synthetic.transfer import seal_mouth
+
+    slit = procedural_head(seed=2, resolution=3000)
+    loop = mouth_opening_loop(slit.vertices, slit.faces)
+    sealed = seal_mouth(slit, loop)
+    cut = cut_mouth_open(sealed.vertices, sealed.faces)
+    assert cut is not None
+    # most of the path runs on the old slit (it may leave it near the corners)
+    assert np.isin(cut.path, loop).mean() > 0.7
+    assert cut.width_mm > 0.7 * 1000 * float(np.ptp(slit.vertices[loop, 0]))
+
+
+@pytest.mark.parametrize("relative", ["data/meshes/flame/FLAME_sample.ply", "data/meshes/biwi6_templates/M6.obj",
+                                      "data/meshes/multiface_templates/20181017.ply"])
+def test_real_faces_with_their_slit_zipped_are_cut_between_the_lips(shared_file, relative):
+    """Real registered faces roll their lips in: the slit lies deep behind the lips' front contact and
+    the nearest vertex to the contact may sit on either lip; the cut must still be one clean slit."""
+    from scantalk.data.synthetic.transfer import seal_mouth
+    from scantalk.geometry.io import read_mesh
+
+    face = read_mesh(shared_file(relative))
+    loop = mouth_opening_loop(face.vertices, face.faces)
+    sealed = seal_mouth(face, loop)
+    cut = cut_mouth_open(sealed.vertices, sealed.faces)
+    assert cut is not None and 35.0 < cut.width_mm < 65.0
+    assert len(boundary_loops(cut.faces)) == len(boundary_loops(sealed.faces)) + 1
+    # no new non-manifold edge (BIWI's faces come with two)
+    assert (edge_topology(cut.faces).valence > 2).sum() == (edge_topology(sealed.faces).valence > 2).sum()
+    # the cut runs between the lips: at the lip line's height, within the slit's height range
+    ys = face.vertices[loop, 1]
+    assert ys.min() - 0.003 < float(np.median(face.vertices[cut.path, 1])) < ys.max() + 0.003
+    if "FLAME" in relative:
+        lm = np.loadtxt(shared_file("data/masks/flame/landmarks68.txt")).astype(int)
+        contact = 0.5 * (face.vertices[lm[62]] + face.vertices[lm[66]])
+        mid = face.vertices[cut.path[np.argmin(np.abs(face.vertices[cut.path, 0] - contact[0]))]]
+        assert np.linalg.norm(mid - contact) < 0.005
+
 def test_merge_maps_cut_displacements_back_to_the_input_vertices(closed):
     cut = cut_mouth_open(closed.vertices, closed.faces)
     V, K = cut.num_vertices, cut.source.size

@@ -4,8 +4,10 @@ Every face the default model was trained on has a mouth slit (a boundary loop be
 on a face without one (a raw scan, a remesh, a sculpted bust with closed lips) the upper and the
 lower lip are joined by the surface, the surface operators couple them, and the model hardly
 opens the mouth. :func:`cut_mouth_open` gives the model a slit instead: the edge path along the lip
-contact line (:func:`~scantalk.geometry.face.features.lip_line`, joined by shortest edge paths) is
-split, each inner path vertex duplicated and its faces below the line moved to the copy. The
+contact line (:func:`~scantalk.geometry.face.features.lip_line`, joined by shortest edge paths,
+loops erased) is split: each inner path vertex is duplicated, and the faces of its fan on the
+lower side of the path (the fan split at the path's two edges there, so that a path that zigzags
+between the lips is still cut cleanly) move to the copy. The
 model predicts on the cut mesh; :meth:`MouthCut.merge` maps its displacements back to the user's
 vertices (a path vertex moves by the mean of its two copies: the user's mesh keeps its topology,
 so its lips stretch apart rather than separate). A cut is only used when our own mouth finder
@@ -19,7 +21,7 @@ from itertools import pairwise
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.sparse.csgraph import dijkstra
+from scipy.sparse.csgraph import connected_components, dijkstra
 
 from scantalk.geometry.face.features import lip_line, mouth_opening_loop, nose_tip
 
@@ -76,7 +78,7 @@ def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
 
 
 def _contact_path(v: np.ndarray, f: np.ndarray, line: np.ndarray) -> np.ndarray | None:
-    """Shortest edge paths joining consecutive lip-line vertices, as one simple path (or None)."""
+    """Shortest edge paths joining consecutive lip-line vertices, loops erased: one simple path (or None)."""
     graph = _edge_graph(v, f)
     gaps = np.linalg.norm(np.diff(v[line], axis=0), axis=1)
     _, pred = dijkstra(graph, indices=line[:-1], return_predecessors=True, limit=4.0 * float(gaps.max()) + 1e-9)
@@ -89,8 +91,54 @@ def _contact_path(v: np.ndarray, f: np.ndarray, line: np.ndarray) -> np.ndarray 
                 return None
             seg.append(p)
         path += seg[::-1][1:]
-    out = np.asarray(path, dtype=np.int64)
-    return out if len(np.unique(out)) == len(out) else None
+    # the line's vertices sit on either lip, so consecutive shortest paths can double back: erase
+    # the loops (the walk stays an edge path from the first line vertex to the last)
+    simple: list[int] = []
+    at: dict[int, int] = {}
+    for p in path:
+        if p in at:
+            for q in simple[at[p] + 1:]:
+                del at[q]
+            del simple[at[p] + 1:]
+        else:
+            at[p] = len(simple)
+            simple.append(p)
+    return np.asarray(simple, dtype=np.int64)
+
+
+def _fan_sides(f: np.ndarray, path: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
+    """For each inner vertex of an edge path, its incident faces left and right of the path (the
+    fan around the vertex split at its two path edges; left: the side of the faces that traverse
+    the incoming edge forwards). None where a fan does not split in two (a boundary or non-manifold
+    vertex, a path that is not simple)."""
+    n = int(f.max()) + 1
+    incidence = sp.csr_matrix((np.ones(f.size), (f.reshape(-1), np.repeat(np.arange(len(f)), 3))), shape=(n, len(f)))
+    left: list[np.ndarray] = []
+    right: list[np.ndarray] = []
+    for a, p, b in zip(path[:-2], path[1:-1], path[2:], strict=True):
+        fs = incidence[p].indices
+        tri = f[fs]
+        if (tri == p).sum() != len(fs):  # a degenerate face repeats p
+            return None
+        # faces around p are joined across their spokes (p, w), except the path's edges (p, a), (p, b)
+        spokes, link = np.unique(tri[tri != p].reshape(-1, 2), return_inverse=True)
+        link = link.reshape(-1, 2)
+        face_of = np.repeat(np.arange(len(fs)), 2)
+        keep = ~np.isin(spokes[link.reshape(-1)], (a, b))
+        graph = sp.coo_matrix((np.ones(int(keep.sum())), (face_of[keep], len(fs) + link.reshape(-1)[keep])),
+                              shape=(len(fs) + len(spokes),) * 2)
+        _, label = connected_components(graph, directed=False)
+        label = label[:len(fs)]
+        if len(np.unique(label)) != 2:
+            return None
+        # the face with the directed edge a -> p is on the left of the path
+        fwd = ((tri == a) & (np.roll(tri, -1, axis=1) == p)).any(axis=1)
+        if fwd.sum() != 1:
+            return None
+        on_left = label == label[np.flatnonzero(fwd)[0]]
+        left.append(fs[on_left])
+        right.append(fs[~on_left])
+    return left, right
 
 
 def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
@@ -109,32 +157,25 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     f = np.asarray(faces, dtype=np.int64)
     if len(f) == 0 or mouth_opening_loop(v, f) is not None:
         return None
-    line = lip_line(v, nose_tip(v))
+    line = lip_line(v, nose_tip(v), f)
     if line is None or float(np.ptp(v[line, 1])) > _MAX_LINE_RISE_M:
         return None
     path = _contact_path(v, f, line)
     if path is None or len(path) < 4 or float(np.ptp(v[path, 1])) > _MAX_LINE_RISE_M:
         return None
-    inner = path[1:-1]
-    order = np.argsort(v[path, 0], kind="stable")
-    centroid = v[f].mean(axis=1)
-    touches = np.isin(f, inner).any(axis=1)
-    below = touches & (centroid[:, 1] < np.interp(centroid[:, 0], v[path[order], 0], v[path[order], 1]))
-    above = touches & ~below
-    # a path vertex is split only where faces lie on both sides of it (else the copy would be unused)
-    on_below = np.zeros(len(v), bool)
-    on_above = np.zeros(len(v), bool)
-    on_below[f[below].reshape(-1)] = True
-    on_above[f[above].reshape(-1)] = True
-    split = inner[on_below[inner] & on_above[inner]]
-    if split.size < 2:
+    sides = _fan_sides(f, path)
+    if sides is None:
         return None
-    copy_of = np.full(len(v), -1, dtype=np.int64)
-    copy_of[split] = len(v) + np.arange(split.size)
+    left, right = sides
+    centroid_y = v[f, 1].mean(axis=1)
+    # the side whose faces lie lower is the lower lip: it moves to the copies
+    lower_left = np.mean([centroid_y[fs].mean() for fs in left]) < np.mean([centroid_y[fs].mean() for fs in right])
+    moving = left if lower_left else right
+    split = path[1:-1]
     new_faces = f.copy()
-    sub = new_faces[below]
-    moved = copy_of[sub]
-    new_faces[below] = np.where(moved >= 0, moved, sub)
+    for k, (p, fs) in enumerate(zip(split, moving, strict=True)):
+        rows = new_faces[fs]
+        new_faces[fs] = np.where(rows == p, len(v) + k, rows)
     new_vertices = np.concatenate([v, v[split]])
     if mouth_opening_loop(new_vertices, new_faces) is None:
         return None

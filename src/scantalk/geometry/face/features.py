@@ -14,8 +14,10 @@ Every finder here assumes the mesh is already in the model frame: run
      are wider, eye openings lie above the nose. A mesh whose only boundary loop is the mouth
      slit (a closed sculpted bust) is found like any other;
   2. **landmarks** (iBUG-68 vertex ids: 48/54 corners, 62/66 inner lip centres) when given;
-  3. the **lip contact line** of a closed mouth: in vertical strips across the mouth, the groove
-     between the two lip bulges below the nose.
+  3. the **lip contact line** of a closed mouth: in vertical sections across the mouth, the
+     grooves between a bulge above and one below; the line is the chain of one groove per section
+     that is deepest, between the most forward bulges, near where lips meet below the nose and
+     smooth across the mouth (:func:`lip_line`).
 
   The opening loop is split at its left- and right-most points into the upper and lower lip
   (which is which is judged from the surface a few edge rings away from the rims).
@@ -246,7 +248,7 @@ def locate_mouth(vertices: np.ndarray, faces: np.ndarray | None, landmarks68: np
         centre[2] = max(v[lm[62], 2], v[lm[66], 2])
         return MouthFrame(centre, 0.5 * float(v[corners[1], 0] - v[corners[0], 0]), corners, upper, lower,
                           False, "landmarks")
-    line = lip_line(v, nose)
+    line = lip_line(v, nose, faces)
     if line is None:
         raise MeshError(f"{name}: cannot locate the mouth (no opening, no landmarks, no lip groove below "
                         f"the nose); is the mesh in the model frame (metres, y up, +z front)?")
@@ -296,42 +298,152 @@ def _midline_contact(v: np.ndarray, faces: np.ndarray, centre: np.ndarray, nose:
     return np.array([centre[0], yc[k], max(float(prof[k]), float(centre[2]))])
 
 
-def lip_line(v: np.ndarray, nose: np.ndarray, half_width: float = 0.025, columns: int = 9) -> np.ndarray | None:
+_LINE_SKIP_COST = 2.0     # per column the lip line leaves out (in the same units as the groove cost)
+_LINE_STEP_M = 0.0015     # the line's rise between neighbouring columns is penalised on this scale
+_LINE_MAX_STEP_M = 0.005  # ... and not allowed beyond this
+_LINE_PRIOR = (-0.040, 0.010)  # where lips meet below the nose tip (m; mean, scale) on the faces we know
+
+
+def _front_profile(v: np.ndarray, faces: np.ndarray | None, x: float, nose: np.ndarray, edges: np.ndarray
+                   ) -> np.ndarray | None:
+    """Front-most depth z per height bin of the surface's section by the plane at ``x`` (the
+    vertices within 3 mm of it for a point cloud), gaps interpolated, lightly smoothed; or None."""
+    if faces is not None and len(faces):
+        pts = plane_section(v, faces, np.array([1.0, 0.0, 0.0]), float(x), float(edges[1] - edges[0]))
+    else:
+        pts = v[np.abs(v[:, 0] - x) < 0.003]
+    pts = pts[(pts[:, 1] > edges[0]) & (pts[:, 1] < edges[-1]) & (pts[:, 2] > nose[2] - 0.05)]
+    if len(pts) < 6:
+        return None
+    b = np.clip(np.digitize(pts[:, 1], edges) - 1, 0, len(edges) - 2)
+    prof = np.full(len(edges) - 1, -np.inf)
+    np.maximum.at(prof, b, pts[:, 2])
+    ok = np.isfinite(prof)
+    if ok.mean() < 0.5:
+        return None
+    yc = 0.5 * (edges[:-1] + edges[1:])
+    prof = np.interp(yc, yc[ok], prof[ok])
+    return np.convolve(np.pad(prof, 1, mode="edge"), np.ones(3) / 3, mode="valid")
+
+
+def _grooves(prof: np.ndarray, bin_m: float, reach_m: float = 0.006) -> list[tuple[int, float, float]]:
+    """(bin, depth m, forwardness m) of each groove of a front profile: a local minimum with a
+    bulge within ``reach_m`` above and below it; depth below the lower of the two bulges,
+    forwardness the lower bulge's z."""
+    w = max(1, round(reach_m / bin_m))
+    out = []
+    for k in np.flatnonzero((prof[1:-1] <= prof[:-2]) & (prof[1:-1] < prof[2:])) + 1:
+        lo, hi = prof[max(0, k - w):k], prof[k + 1:k + 1 + w]
+        if len(lo) == 0 or len(hi) == 0:
+            continue
+        bulge = min(float(lo.max()), float(hi.max()))
+        depth = bulge - float(prof[k])
+        if depth > 0.0002:
+            out.append((int(k), depth, bulge))
+    return out
+
+
+def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, half_width: float = 0.025,
+             columns: int = 11) -> np.ndarray | None:
     """Vertex ids along the lip contact line of a closed mouth, left to right, or None.
 
-    In each of ``columns`` vertical strips across the mouth, the front-most depth z(y) is profiled in
-    1 mm bins between 1.5 and 6.5 cm below the nose tip; the lip line is the deepest point between
-    the two highest bulges (upper and lower lip) at least 6 mm apart.
+    In each of ``columns`` vertical sections across the mouth (of the surface when ``faces`` is
+    given, else of the vertices near the plane), the front-most depth z(y) is profiled in 0.5 mm
+    bins between 1 and 7 cm below the nose tip; its grooves (a dip between a bulge above and one
+    below) are the candidates. The line is the chain of one groove per column (columns may be left
+    out at a cost) that is deepest, between the most forward bulges, nearest where lips usually
+    meet below the nose, and smoothest from column to column (dynamic programming): one column
+    alone mistakes the chin's or the nose's groove for the lips'.
     """
-    out = []
-    edges = np.arange(nose[1] - 0.065, nose[1] - 0.015 + 1e-9, 0.001)
-    for x in np.linspace(nose[0] - half_width, nose[0] + half_width, columns):
-        sel = np.nonzero((np.abs(v[:, 0] - x) < 0.003) & (v[:, 1] > edges[0]) & (v[:, 1] < edges[-1])
-                         & (v[:, 2] > nose[2] - 0.05))[0]
-        if len(sel) < 6:
-            continue
-        b = np.clip(np.digitize(v[sel, 1], edges) - 1, 0, len(edges) - 2)
-        prof = np.full(len(edges) - 1, -np.inf)
-        np.maximum.at(prof, b, v[sel, 2])
-        ok = np.isfinite(prof)
-        if ok.sum() < 8:
-            continue
-        yc = 0.5 * (edges[:-1] + edges[1:])
-        prof = np.interp(yc, yc[ok], prof[ok])
-        prof = np.convolve(np.pad(prof, 1, mode="edge"), np.ones(3) / 3, mode="valid")
-        peaks = np.nonzero((prof[1:-1] >= prof[:-2]) & (prof[1:-1] >= prof[2:]))[0] + 1
-        if len(peaks) < 2:
-            continue
-        top = peaks[np.argsort(-prof[peaks], kind="stable")]
-        first = top[0]
-        second = next((q for q in top[1:] if abs(q - first) >= 6), None)
-        if second is None:
-            continue
-        lo, hi = sorted((first, second))
-        groove = lo + int(np.argmin(prof[lo:hi + 1]))
-        target = np.array([x, yc[groove], prof[groove]])
-        out.append(int(sel[np.argmin(np.linalg.norm(v[sel] - target, axis=1))]))
-    if len(out) < 3:
+    bin_m = 0.0005
+    edges = np.arange(nose[1] - 0.070, nose[1] - 0.010 + 1e-9, bin_m)
+    yc = 0.5 * (edges[:-1] + edges[1:])
+    xs = np.linspace(nose[0] - half_width, nose[0] + half_width, columns)
+    cands: list[list[tuple[float, float, float]]] = []  # per column: (y, z, cost)
+    for x in xs:
+        prof = _front_profile(v, faces, x, nose, edges)
+        col: list[tuple[float, float, float]] = []
+        if prof is not None:
+            found = _grooves(prof, bin_m)
+            if found:
+                front = max(g[2] for g in found)
+                for k, depth, bulge in found:
+                    prior = (yc[k] - nose[1] - _LINE_PRIOR[0]) / _LINE_PRIOR[1]
+                    cost = -min(depth, 0.004) / 0.001 + 0.5 * (front - bulge) / 0.001 + prior ** 2
+                    col.append((float(yc[k]), float(prof[k]), cost))
+        if col:  # relative to the column's best groove: a column is left out only for a rough step
+            low = min(c[2] for c in col)
+            col = [(y, z, u - low) for y, z, u in col]
+        cands.append(col)
+    # best chain: best[c][i] = lowest cost of a chain ending at candidate i of column c
+    n = len(cands)
+    best: list[np.ndarray] = []
+    back: list[list[tuple[int, int] | None]] = []
+    for c in range(n):
+        bc = np.empty(len(cands[c]))
+        bk: list[tuple[int, int] | None] = []
+        for i, (y, _, u) in enumerate(cands[c]):
+            top, arg = _LINE_SKIP_COST * c, None  # start here: the columns before are left out
+            for p in range(c):
+                for j, (yp, _, _) in enumerate(cands[p]):
+                    dy = abs(y - yp)
+                    if dy > _LINE_MAX_STEP_M * (c - p):
+                        continue
+                    cost = best[p][j] + (dy / ((c - p) * _LINE_STEP_M)) ** 2 + _LINE_SKIP_COST * (c - p - 1)
+                    if cost < top:
+                        top, arg = cost, (p, j)
+            bc[i] = top + u
+            bk.append(arg)
+        best.append(bc)
+        back.append(bk)
+    end, total = None, np.inf
+    for c in range(n):
+        for i in range(len(cands[c])):
+            t = best[c][i] + _LINE_SKIP_COST * (n - 1 - c)
+            if t < total:
+                end, total = (c, i), t
+    chain = []
+    while end is not None:
+        chain.append(end)
+        end = back[end[0]][end[1]]
+    if len(chain) < 3:
         return None
+    picks = []  # per chosen column: vertices near its groove point, nearest first
+    for c, i in chain[::-1]:
+        y, z, _ = cands[c][i]
+        target = np.array([xs[c], y, z])
+        near = np.flatnonzero(np.abs(v[:, 0] - xs[c]) < 0.004)
+        if near.size:
+            d = np.linalg.norm(v[near] - target, axis=1)
+            order = np.argsort(d, kind="stable")[:6]
+            picks.append(near[order[d[order] < d[order[0]] + 0.003]])
+    if len(picks) < 3:
+        return None
+    out = _same_side_chain(v, faces, picks) if faces is not None and len(faces) else [int(p[0]) for p in picks]
     arr = np.unique(np.asarray(out, dtype=np.int64))
     return arr[np.argsort(v[arr, 0], kind="stable")] if len(arr) >= 3 else None
+
+
+def _same_side_chain(v: np.ndarray, faces: np.ndarray, picks: list[np.ndarray]) -> list[int]:
+    """One vertex per column, the chain shortest along the surface: at a groove the nearest vertex
+    can lie on either lip, and two on opposite lips are joined only around the inside of the mouth."""
+    from scipy.sparse.csgraph import dijkstra
+
+    e = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
+    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
+    n = len(v)
+    graph = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    cost = [np.zeros(len(picks[0]))]
+    back = []
+    for a, b in pairwise(picks):
+        reach = 3.0 * float(np.linalg.norm(v[a[0]] - v[b[0]])) + 0.005
+        d = dijkstra(graph, indices=a, limit=reach)[:, b]  # (len a, len b), inf beyond reach
+        total = cost[-1][:, None] + np.where(np.isfinite(d), d, 1.0)
+        back.append(np.argmin(total, axis=0))
+        cost.append(total.min(axis=0))
+    k = int(np.argmin(cost[-1]))
+    chain = [int(picks[-1][k])]
+    for c in range(len(back) - 1, -1, -1):
+        k = int(back[c][k])
+        chain.append(int(picks[c][k]))
+    return chain[::-1]
