@@ -1,0 +1,24 @@
+"""The README's mouth-cut table is what benchmarks/mouth_cut.py prints from the committed
+benchmarks/results/mouth_cut.json (no number in it is typed by hand)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tests.support.scripts import load_script
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_mouth_cut_block_is_generated_from_the_committed_results():
+    bench = load_script("benchmarks/mouth_cut.py")
+    doc = json.loads((ROOT / "benchmarks" / "results" / "mouth_cut.json").read_text())
+    readme = (ROOT / "README.md").read_text()
+    block = readme[readme.index(bench.README_BEGIN) + len(bench.README_BEGIN): readme.index(bench.README_END)]
+    assert bench.table(doc) in block
+    # the counts in the table are the rows' own verdicts
+    assert f"| zipped slits | {len(doc['zipped_slits'])} | {sum(r['ok'] for r in doc['zipped_slits'])} |" in block
+    for r in doc["zipped_slits"] + doc["closed"]:
+        lo, hi = doc["width_bounds_mm"]
+        assert r["ok"] == bool(r["cut"] and lo <= r["width_mm"] <= hi)
