@@ -160,7 +160,10 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     line = lip_line(v, nose_tip(v), f)
     if line is None or float(np.ptp(v[line, 1])) > _MAX_LINE_RISE_M:
         return None
-    path = _contact_path(v, f, line)
+    # the edge graph of the faces around the line only (the cost must not grow with the scan)
+    c = v[f].mean(axis=1)
+    lo, hi = v[line].min(axis=0) - 0.015, v[line].max(axis=0) + 0.015
+    path = _contact_path(v, f[((c[:, :2] > lo[:2]) & (c[:, :2] < hi[:2])).all(axis=1)], line)
     if path is None or len(path) < 4 or float(np.ptp(v[path, 1])) > _MAX_LINE_RISE_M:
         return None
     sides = _fan_sides(f, path)

@@ -357,6 +357,10 @@ def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, h
     """
     bin_m = 0.0005
     edges = np.arange(nose[1] - 0.070, nose[1] - 0.010 + 1e-9, bin_m)
+    if faces is not None and len(faces):  # only the faces around the mouth (the cost must not grow with the scan)
+        c = v[faces].mean(axis=1)
+        faces = faces[(np.abs(c[:, 0] - nose[0]) < half_width + 0.012) & (c[:, 1] > edges[0] - 0.012)
+                      & (c[:, 1] < edges[-1] + 0.012) & (c[:, 2] > nose[2] - 0.06)]
     yc = 0.5 * (edges[:-1] + edges[1:])
     xs = np.linspace(nose[0] - half_width, nose[0] + half_width, columns)
     cands: list[list[tuple[float, float, float]]] = []  # per column: (y, z, cost)
