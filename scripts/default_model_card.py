@@ -223,9 +223,16 @@ def _sealed_sentence(q: dict) -> str:
     if not pairs:
         return ""
     spread = ", ".join(f"{s} {_f(fams[s]['gap_std_ratio'])} -> {_f(fams[u]['gap_std_ratio'])}" for u, s in pairs)
-    return ("Every training face has a mouth slit, and the model opens a mouth mostly through it: with the slit of the "
-            f"test faces zipped shut, the predicted / true lip-gap spread falls ({spread}); `scantalk animate` "
-            "cuts a closed mouth open for the model, but only where it finds a level lip contact line.")
+    lower = sum(fams[u]["gap_std_ratio"] < fams[s]["gap_std_ratio"] for u, s in pairs)
+    trend = ("falls" if lower == len(pairs) else "rises" if lower == 0 else f"falls on {lower} of {len(pairs)} families")
+    text = ("Every training face has a mouth slit, and the model opens a mouth mostly through it: with the slit of the "
+            f"test faces zipped shut, the predicted / true lip-gap spread {trend} ({spread})")
+    if all("cut_open" in fams[u] for u, _ in pairs):  # quality.json records which sealed faces were cut open
+        cut = sum(fams[u]["cut_open"] for u, _ in pairs)
+        total = sum(fams[u]["sequences"] for u, _ in pairs)
+        return text + (f"; those scores use `scantalk animate`'s mouth cut, which found the lip contact line and cut "
+                       f"the face open on {cut} of those {total} sequences.")
+    return text + "; `scantalk animate` cuts a closed mouth open for the model, but only where it finds a level lip contact line."
 
 
 def card_markdown(q: dict, config: dict) -> str:

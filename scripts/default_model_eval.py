@@ -270,8 +270,9 @@ def procedural(model, data: Path, *, per_family: int = 0, log=print) -> dict:
             outs = {"model": pred, "static": np.repeat(tpl[None], T, 0), "time_mean": np.repeat(pred.mean(0, keepdims=True), T, 0),
                     "mismatched_audio": mism}
             g = res.setdefault(fam, {"sequences": 0, "frames": 0, **{b: {"lve": 0.0, "mve": 0.0, "fdd": 0.0} for b in outs},
-                                     "gap_var_pred": 0.0, "gap_var_gt": 0.0})
+                                     "gap_var_pred": 0.0, "gap_var_gt": 0.0, "cut_open": 0})
             g["sequences"] += 1
+            g["cut_open"] += int(cut is not None)  # sequences whose face was cut open for the model
             g["frames"] += T
             for b, o in outs.items():
                 m = compute_metrics([o.astype(np.float32)], [gt.astype(np.float32)], [seq.template], lip, up)

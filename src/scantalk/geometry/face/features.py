@@ -343,8 +343,8 @@ def _grooves(prof: np.ndarray, bin_m: float, reach_m: float = 0.006) -> list[tup
     return out
 
 
-def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, half_width: float = 0.025,
-             columns: int = 11) -> np.ndarray | None:
+def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, half_width: float = 0.030,
+             columns: int = 13) -> np.ndarray | None:
     """Vertex ids along the lip contact line of a closed mouth, left to right, or None.
 
     In each of ``columns`` vertical sections across the mouth (of the surface when ``faces`` is
