@@ -90,3 +90,20 @@ def test_candidate_comparison_states_the_cards_verdicts(quality, tmp_path):
     for cand in experiment["candidates"].values():
         assert [t["name"] for t in cand["targets"]] == [t["name"] for t in s["targets"]]
         assert cand["targets_met"] == sum(t["met"] for t in cand["targets"])
+
+
+def test_the_sealed_face_sentence_follows_the_numbers_and_the_cuts():
+    card = _card_module()
+
+    def fam(gap: float, cut: int | None = None) -> dict:
+        return {"gap_std_ratio": gap, "sequences": 6, **({} if cut is None else {"cut_open": cut})}
+
+    q = {"procedural": {"test_seen_topology": {"biwi6": fam(0.6), "vocaset": fam(0.7)},
+                        "test_unseen_topology": {"biwi6/sealed": fam(0.4, 6), "vocaset/sealed": fam(0.8, 2)}}}
+    text = card._sealed_sentence(q)
+    assert "falls on 1 of 2 families" in text and "biwi6 0.60 -> 0.40" in text
+    assert "cut the face open on 8 of those 12 sequences" in text
+    # an older quality.json without the cut counts keeps the general sentence
+    q["procedural"]["test_unseen_topology"] = {"biwi6/sealed": fam(0.4), "vocaset/sealed": fam(0.5)}
+    text = card._sealed_sentence(q)
+    assert "spread falls (" in text and "only where it finds a level lip contact line" in text
