@@ -1,6 +1,7 @@
 """Does `scantalk animate` find the lips of a closed mouth and cut it open for the model?
 
     python benchmarks/mouth_cut.py [--json benchmarks/results/mouth_cut.json] [--update-readme]
+        [--baseline OLD.json --baseline-label "git e2c5710"]   (this script run on an earlier checkout)
     python benchmarks/mouth_cut.py --from-json benchmarks/results/mouth_cut.json --update-readme
 
 Every face the default model learnt from has a mouth slit; a face without one (a raw scan, a remesh,
@@ -120,18 +121,24 @@ def measure() -> dict[str, Any]:
     return {"zipped_slits": zipped, "closed": closed, "width_bounds_mm": list(WIDTH_MM), "loadavg": os.getloadavg()[0]}
 
 
-def table(doc: dict[str, Any]) -> str:
+def _rows(doc: dict[str, Any], code: str) -> list[str]:
     z, c = doc["zipped_slits"], doc["closed"]
     cut = [r for r in z if r["ok"]]
     ratio = [r["width_mm"] / r["slit_width_mm"] for r in cut]
     width = f"{np.median(ratio):.2f} ({min(ratio):.2f}-{max(ratio):.2f})" if cut else "-"
     to_slit = f"{np.median([r['path_to_slit_mm'] for r in cut]):.1f}" if cut else "-"
-    lines = [("| set | meshes | cut open | cut width / slit width, median (range) | cut path to the slit, median mm "
+    return [(f"| zipped slits | {code} | {len(z)} | {sum(r['ok'] for r in z)} | {width} | {to_slit} | "
+             f"{np.median([r['seconds'] for r in z if 'seconds' in r]):.2f} |"),
+            f"| closed as captured | {code} | {len(c)} | {sum(r['ok'] for r in c)} | - | - | {np.median([r['seconds'] for r in c]):.2f} |"]
+
+
+def table(doc: dict[str, Any]) -> str:
+    z, c = doc["zipped_slits"], doc["closed"]
+    lines = [("| set | code | meshes | cut open | cut width / slit width, median (range) | cut path to the slit, median mm "
               "| s per face, median |"),
-             "|---|---:|---:|---:|---:|---:|",
-             (f"| zipped slits | {len(z)} | {sum(r['ok'] for r in z)} | {width} | {to_slit} | "
-              f"{np.median([r['seconds'] for r in z if 'seconds' in r]):.2f} |"),
-             f"| closed as captured | {len(c)} | {sum(r['ok'] for r in c)} | - | - | {np.median([r['seconds'] for r in c]):.2f} |"]
+             "|---|---|---:|---:|---:|---:|---:|", *_rows(doc, "this version")]
+    if "baseline" in doc:  # the same script run on an earlier version of the code
+        lines += _rows(doc["baseline"], doc["baseline"]["label"])
     closed = [f"{Path(r['mesh']).stem} " + (f"{r['width_mm']:.0f} mm" if r["cut"] else "not cut")
               + (f" ({r['landmark_error_mm']:.1f} mm from the landmarks' lip contact)" if "landmark_error_mm" in r else "")
               for r in c]
@@ -147,6 +154,9 @@ def main() -> int:
     ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "mouth_cut.json")
     ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
     ap.add_argument("--update-readme", action="store_true", help="write the table between the README's markers")
+    ap.add_argument("--baseline", type=Path, default=None,
+                    help="the JSON of this script run on an earlier version of the code, shown beside this run")
+    ap.add_argument("--baseline-label", default="earlier version", help="what --baseline measured (e.g. a git commit)")
     args = ap.parse_args()
     if args.from_json:
         doc = json.loads(args.from_json.read_text())
@@ -155,6 +165,9 @@ def main() -> int:
             print(f"skipped: {align.MESHES} not found (set SCANTALK_SHARED)")
             return 0
         doc = measure()
+        if args.baseline:
+            base = json.loads(args.baseline.read_text())
+            doc["baseline"] = {"label": args.baseline_label, "zipped_slits": base["zipped_slits"], "closed": base["closed"]}
         from scantalk.atomic import atomic_write_text
 
         atomic_write_text(args.json, json.dumps(doc, indent=1))

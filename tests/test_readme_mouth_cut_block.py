@@ -18,7 +18,12 @@ def test_mouth_cut_block_is_generated_from_the_committed_results():
     block = readme[readme.index(bench.README_BEGIN) + len(bench.README_BEGIN): readme.index(bench.README_END)]
     assert bench.table(doc) in block
     # the counts in the table are the rows' own verdicts
-    assert f"| zipped slits | {len(doc['zipped_slits'])} | {sum(r['ok'] for r in doc['zipped_slits'])} |" in block
-    for r in doc["zipped_slits"] + doc["closed"]:
+    assert f"| zipped slits | this version | {len(doc['zipped_slits'])} | {sum(r['ok'] for r in doc['zipped_slits'])} |" in block
+    rows = doc["zipped_slits"] + doc["closed"]
+    if "baseline" in doc:  # the earlier code, measured by the same script, is shown beside it
+        b = doc["baseline"]
+        assert f"| zipped slits | {b['label']} | {len(b['zipped_slits'])} | {sum(r['ok'] for r in b['zipped_slits'])} |" in block
+        rows += b["zipped_slits"] + b["closed"]
+    for r in rows:
         lo, hi = doc["width_bounds_mm"]
         assert r["ok"] == bool(r["cut"] and lo <= r["width_mm"] <= hi)
