@@ -118,7 +118,10 @@ def test_not_a_face_and_closed_lips_are_reported(face, tiny_model_dir):
     closed = procedural_head(seed=3, resolution=600, mouth_opening=False)
     anim = animate(closed, (voiced_tone(0.5), 16000), model=tiny_model_dir)
     assert not anim.report["mouth_opening"]
-    assert any("cannot part" in w for w in anim.report["warnings"])
+    # even this coarse head's lip contact line is found: the report says the mouth is cut open for the model
+    assert anim.report["mouth_cut"] and any("cut open along the lip contact line" in w for w in anim.report["warnings"])
+    plain = animate(closed, (voiced_tone(0.5), 16000), model=tiny_model_dir, mouth_cut=False)
+    assert any("cannot part" in w for w in plain.report["warnings"])
 
 
 def test_point_cloud_and_huge_mesh_are_refused(face, tiny_model_dir):
