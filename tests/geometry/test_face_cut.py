@@ -62,10 +62,6 @@ def test_a_zipped_slit_is_cut_open_where_it_was():
     assert cut is not None
     # most of the path runs on the old slit (it may leave it near the corners)
     assert np.isin(cut.path, loop).mean() > 0.7
-    # on a rim of the old slit, one side is the thin zipped strip: the rim follows its own lip, so
-    # a rim vertex moves with its lip rather than halfway to the other
-    on_rim = np.isin(cut.source, loop)
-    assert np.median(np.minimum(cut.copy_weight[on_rim], 1 - cut.copy_weight[on_rim])) < 0.2
     assert cut.width_mm > 0.7 * 1000 * float(np.ptp(slit.vertices[loop, 0]))
 
 
@@ -103,11 +99,7 @@ def test_merge_maps_cut_displacements_back_to_the_input_vertices(closed):
     assert out.shape == (4, V, 3)
     keep = np.setdiff1d(np.arange(V), cut.source)
     assert np.array_equal(out[:, keep], disp[:, keep])
-    w = cut.copy_weight[:, None]
-    assert w.shape == (K, 1) and ((w > 0) & (w < 1)).all()
-    np.testing.assert_allclose(out[:, cut.source], (1 - w) * disp[:, cut.source] + w * disp[:, V:])
-    # where the lips meet at the path (a closed mouth), each side holds about half the surface
-    assert 0.3 < float(np.median(cut.copy_weight)) < 0.7
+    np.testing.assert_allclose(out[:, cut.source], 0.5 * (disp[:, cut.source] + disp[:, V:]))
 
 
 def test_no_cut_where_there_is_an_opening_or_no_lip_line():

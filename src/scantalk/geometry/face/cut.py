@@ -9,8 +9,8 @@ loops erased) is split: each inner path vertex is duplicated, and the faces of i
 lower side of the path (the fan split at the path's two edges there, so that a path that zigzags
 between the lips is still cut cleanly) move to the copy. The
 model predicts on the cut mesh; :meth:`MouthCut.merge` maps its displacements back to the user's
-vertices (a path vertex moves by the mean of its two copies, weighted by the surface around it on
-each side: the user's mesh keeps its topology, so its lips stretch apart rather than separate). A cut is only used when our own mouth finder
+vertices (a path vertex moves by the mean of its two copies: the user's mesh keeps its topology,
+so its lips stretch apart rather than separate). A cut is only used when our own mouth finder
 then sees a proper mouth opening on it.
 """
 
@@ -24,7 +24,6 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, dijkstra
 
 from scantalk.geometry.face.features import lip_line, mouth_opening_loop, nose_tip
-from scantalk.geometry.face.surface import face_normals
 
 __all__ = ["MouthCut", "cut_mouth_open"]
 
@@ -42,10 +41,6 @@ class MouthCut:
         source: (K,) input vertex id of each copy.
         num_vertices: V, the input's vertex count.
         path: the contact path's vertex ids (input ids, left to right).
-        copy_weight: (K,) how much of each split vertex's motion its copy gives (the rest comes from
-            the original): the share of the vertex's surrounding area on the copy's side. 0.5 where
-            both lips meet at the vertex; towards 0 or 1 where the path runs along one lip's rim and
-            the other side is a thin strip (a zipped slit), so that the rim moves with its lip.
     """
 
     vertices: np.ndarray
@@ -53,15 +48,12 @@ class MouthCut:
     source: np.ndarray
     num_vertices: int
     path: np.ndarray
-    copy_weight: np.ndarray | None = None
 
     def merge(self, displacement: np.ndarray) -> np.ndarray:
         """(..., V + K, 3) displacements on the cut mesh -> (..., V, 3) on the input's vertices."""
         d = np.asarray(displacement)
         out = d[..., : self.num_vertices, :].copy()
-        w = np.full(self.source.size, 0.5) if self.copy_weight is None else np.asarray(self.copy_weight)
-        w = w.astype(d.dtype)[:, None]
-        out[..., self.source, :] = (1.0 - w) * out[..., self.source, :] + w * d[..., self.num_vertices:, :]
+        out[..., self.source, :] = 0.5 * (out[..., self.source, :] + d[..., self.num_vertices:, :])
         return out
 
     @property
@@ -181,11 +173,8 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     centroid_y = v[f, 1].mean(axis=1)
     # the side whose faces lie lower is the lower lip: it moves to the copies
     lower_left = np.mean([centroid_y[fs].mean() for fs in left]) < np.mean([centroid_y[fs].mean() for fs in right])
-    moving, staying = (left, right) if lower_left else (right, left)
+    moving = left if lower_left else right
     split = path[1:-1]
-    _, area = face_normals(v, f)
-    moved_area = np.array([area[fs].sum() for fs in moving])
-    copy_weight = moved_area / np.maximum(moved_area + np.array([area[fs].sum() for fs in staying]), 1e-300)
     new_faces = f.copy()
     for k, (p, fs) in enumerate(zip(split, moving, strict=True)):
         rows = new_faces[fs]
@@ -193,4 +182,4 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     new_vertices = np.concatenate([v, v[split]])
     if mouth_opening_loop(new_vertices, new_faces) is None:
         return None
-    return MouthCut(new_vertices, new_faces, split, len(v), path, copy_weight)
+    return MouthCut(new_vertices, new_faces, split, len(v), path)
