@@ -353,7 +353,7 @@ def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, h
     below) are the candidates. The line is the chain of one groove per column (columns may be left
     out at a cost) that is deepest, between the most forward bulges, nearest where lips usually
     meet below the nose, and smoothest from column to column (dynamic programming): one column
-    alone mistakes the chin's or the nose's groove for the lips'.
+    alone mistakes the chin's or the nose's groove for the lips'. The chain must cross the midline.
     """
     bin_m = 0.0005
     edges = np.arange(nose[1] - 0.070, nose[1] - 0.010 + 1e-9, bin_m)
@@ -410,7 +410,9 @@ def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, h
     while end is not None:
         chain.append(end)
         end = back[end[0]][end[1]]
-    if len(chain) < 3:
+    # the lips meet across the midline; a chain that skips the middle (the creases of closed eyes
+    # either side of the nose, on a face seen upside down) is not a lip line
+    if len(chain) < 3 or all(abs(c - n // 2) > 1 for c, _ in chain):
         return None
     picks = []  # per chosen column: vertices near its groove point, nearest first
     for c, i in chain[::-1]:

@@ -491,7 +491,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose, iters=10, sub=400)
             cost_v, inl_v, rms_v = _score(x, tree, s_v, r_v, t_v)
             fits.append((cost_v, s_v, r_v, t_v, inl_v, rms_v, best[6] + f"+{name}"))
-    best, margin, prominence, upright_gap = _best_by_cues(fits, x, v, f, loops, c0, r0)
+    best, margin, prominence, upright_gap = _best_by_cues(fits, x, v, f, loops, c0, r0, lips=True)
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
     scale = s / r0
@@ -506,12 +506,24 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                             "upright_gap_mm": round(upright_gap * 1000, 3), "alternatives": len(fits)})
 
 
+def _cuts_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
+    """Whether a closed mouth's lip contact line is found below the fitted nose (and cut open)."""
+    from scantalk.geometry.face.cut import cut_mouth_open
+
+    _, s, r, t = fit[:4]
+    return cut_mouth_open((s / r0) * (v - c0) @ r.T + t, f) is not None
+
+
 def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray | None,
-                  loops: list[np.ndarray], c0: np.ndarray, r0: float) -> tuple[tuple, float, float, float]:
+                  loops: list[np.ndarray], c0: np.ndarray, r0: float, *, lips: bool = False
+                  ) -> tuple[tuple, float, float, float]:
     """(best fit, margin m, its nose prominence m, upright gap m) by the truncated cost and two cues of an upright face:
 
     * a mouth opening below the fitted nose counts as :data:`_MOUTH_BONUS_M` less cost (upside
-      down or turned round, none is there);
+      down or turned round, none is there); with ``lips``, where no fit has one (a closed mouth),
+      a lip contact line that :func:`~scantalk.geometry.face.cut.cut_mouth_open` can cut open
+      counts the same, tried only on the best fit and the (at most two) fits more than 30 degrees
+      from it that the bonus could put ahead (the cut costs about 0.3 s on a 50k-vertex scan);
     * a nose that stands out of the cheeks (:func:`~scantalk.geometry.face.features.face_likeness`
       on the fitted sample): without one (the reference face laid on the back of a head, a dome,
       an egg) the fit costs up to :data:`_NOSE_PENALTY_M` more.
@@ -523,12 +535,23 @@ def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray
     eff = [q[0] - (_MOUTH_BONUS_M if m else 0.0) + _NOSE_PENALTY_M * float(np.clip((0.02 - p) / 0.01, 0.0, 1.0))
            for q, m, p in zip(fits, mouth, prom)]
     order = np.argsort(eff, kind="stable")
+    lip_line = [False] * len(fits)
+    if lips and f is not None and not any(mouth):
+        top = int(order[0])
+        rivals = [int(i) for i in order[1:] if eff[i] - eff[top] < _MOUTH_BONUS_M
+                  and rotation_angle_deg(fits[i][2], fits[top][2]) > 30.0][:2]
+        if rivals:
+            for i in [top, *rivals]:
+                if _cuts_below_nose(v, f, c0, r0, fits[i]):
+                    lip_line[i] = True
+                    eff[i] -= _MOUTH_BONUS_M
+            order = np.argsort(eff, kind="stable")
     bi = int(order[0])
     best = fits[bi]
     others = [eff[i] for i in order[1:] if rotation_angle_deg(fits[i][2], best[2]) > 30.0]
     margin = (min(others) - eff[bi]) if others else _TRUNC_M
-    if mouth[bi]:
-        best = (*best[:6], best[6] + "+mouth")
+    if mouth[bi] or lip_line[bi]:
+        best = (*best[:6], best[6] + ("+mouth" if mouth[bi] else "+lip-line"))
     # how much worse the mesh's own axes fit (the best fit within 20 degrees of no rotation)
     upright = [eff[i] for i in range(len(fits)) if rotation_angle_deg(fits[i][2], np.eye(3)) < 20.0]
     gap = (min(upright) - eff[bi]) if upright else _TRUNC_M
