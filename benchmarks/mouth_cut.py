@@ -34,9 +34,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import align  # the pose benchmark's mesh folder
+from _common import save_json, update_readme
 
 ROOT = Path(__file__).resolve().parents[1]
-README_BEGIN, README_END = "<!-- mouth-cut:begin -->", "<!-- mouth-cut:end -->"
+README_MARKER = "mouth-cut"  # <!-- mouth-cut:start --> ... <!-- mouth-cut:end --> in the README
 WIDTH_MM = (30.0, 70.0)
 
 
@@ -168,22 +169,13 @@ def main() -> int:
         if args.baseline:
             base = json.loads(args.baseline.read_text())
             doc["baseline"] = {"label": args.baseline_label, "zipped_slits": base["zipped_slits"], "closed": base["closed"]}
-        from scantalk.atomic import atomic_write_text
-
-        atomic_write_text(args.json, json.dumps(doc, indent=1))
+        save_json(args.json, doc)
     text = table(doc)
     print(text)
     if args.update_readme:
-        readme = ROOT / "README.md"
-        body = readme.read_text()
-        if README_BEGIN not in body or README_END not in body:
-            print(f"README.md has no {README_BEGIN} markers", file=sys.stderr)
-            return 1
-        head, rest = body.split(README_BEGIN, 1)
-        _, tail = rest.split(README_END, 1)
         note = ("_Measured by `python benchmarks/mouth_cut.py` into `benchmarks/results/mouth_cut.json`; this table "
                 "is printed from that file by `--from-json benchmarks/results/mouth_cut.json --update-readme`._")
-        readme.write_text(f"{head}{README_BEGIN}\n{note}\n\n{text}\n{README_END}{tail}")
+        update_readme(README_MARKER, f"{note}\n\n{text}")
     return 0
 
 

@@ -15,7 +15,8 @@ def test_mouth_cut_block_is_generated_from_the_committed_results():
     bench = load_script("benchmarks/mouth_cut.py")
     doc = json.loads((ROOT / "benchmarks" / "results" / "mouth_cut.json").read_text())
     readme = (ROOT / "README.md").read_text()
-    block = readme[readme.index(bench.README_BEGIN) + len(bench.README_BEGIN): readme.index(bench.README_END)]
+    start, end = f"<!-- {bench.README_MARKER}:start -->", f"<!-- {bench.README_MARKER}:end -->"
+    block = readme[readme.index(start) + len(start): readme.index(end)]
     assert bench.table(doc) in block
     # the counts in the table are the rows' own verdicts
     assert f"| zipped slits | this version | {len(doc['zipped_slits'])} | {sum(r['ok'] for r in doc['zipped_slits'])} |" in block
