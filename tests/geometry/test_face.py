@@ -296,7 +296,7 @@ def test_a_closed_mouth_breaks_an_upside_down_tie():
     """Two fits of a closed-mouth head that cost the same, upright and turned upside down about the
     nose: without an opening to tell them apart, the lip contact line that can be cut open below the
     fitted nose decides (the upside-down pose has none there)."""
-    from scantalk.geometry.face.pose import _best_by_cues
+    from scantalk.geometry.face.pose_cues import best_by_cues
 
     head = procedural_head(seed=3, resolution=3000, mouth_opening=False)
     v, f = head.vertices, head.faces
@@ -305,6 +305,6 @@ def test_a_closed_mouth_breaks_an_upside_down_tie():
     upright = (0.004, 1.0, np.eye(3), np.zeros(3), 0.8, 2.0, "upright")
     upside_down = (0.004, 1.0, flip, nose - flip @ nose, 0.8, 2.0, "upside-down")
     fits = [upside_down, upright]  # the tie goes to the first one listed without the cue
-    assert _best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0)[0][6] == "upside-down"
-    best, margin, _, _ = _best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, lips=True)
+    assert best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0)[0][6] == "upside-down"
+    best, margin, _, _ = best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, lips=True)
     assert best[6] == "upright+lip-line" and margin > 0.0009

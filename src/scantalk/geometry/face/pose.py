@@ -38,7 +38,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
-from scantalk.geometry.face.features import face_likeness, mouth_opening_loop
+from scantalk.geometry.face.pose_cues import best_by_cues, rotation_angle_deg
 from scantalk.geometry.face.reference import reference_face
 from scantalk.geometry.face.surface import plane_section, sample_surface
 from scantalk.geometry.face.units import guess_units
@@ -58,8 +58,6 @@ _PROFILE_TRUNC_M = 0.006
 #: The inlier share ramps from 0 to 1 between these, the margin up to this
 _CONF_INLIERS = (0.55, 0.85)
 _CONF_MARGIN_M = 0.00125
-_MOUTH_BONUS_M = 0.001  # a mouth opening below the fitted nose counts as this much less cost
-_NOSE_PENALTY_M = 0.0015  # no nose standing out of the cheeks costs this much more
 _SWEEP_STEPS = 12  # turns about the mirror plane's normal tried on the best hypothesis (see _sweep)
 
 
@@ -105,12 +103,6 @@ class PoseFit:
                 "residual_mm": round(self.residual_mm, 3), "margin": round(self.margin, 5),
                 "symmetry": round(self.symmetry, 5), "method": self.method, "candidates": self.candidates,
                 "seconds": round(self.seconds, 3), **self.details}
-
-
-def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
-    """Angle (degrees) of the rotation ``a @ b.T`` (0 when the two rotations agree)."""
-    c = (np.trace(np.asarray(a) @ np.asarray(b).T) - 1.0) / 2.0
-    return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
 # ------------------------------------------------------------------------------------------ sampling
@@ -385,13 +377,6 @@ def _score(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray,
     return 0.5 * (float(np.minimum(df, _TRUNC_M).mean()) + back), float(inl.mean()), rms
 
 
-def _has_mouth_below_nose(v: np.ndarray, f: np.ndarray, loops: list[np.ndarray], c0: np.ndarray, r0: float,
-                          fit: tuple) -> bool:
-    _, s, r, t = fit[:4]
-    model = (s / r0) * (v - c0) @ r.T + t
-    return mouth_opening_loop(model, f, reference_face().nose_tip, loops=loops) is not None
-
-
 def _confidence(inliers: float | np.ndarray, margin: float | np.ndarray, prominence: float | np.ndarray, *,
                 inlier_ramp: tuple[float, float] = _CONF_INLIERS, margin_m: float = _CONF_MARGIN_M) -> np.ndarray:
     """0-1 from the inlier share, the margin (m) over the best distinct alternative and the nose (m);
@@ -482,7 +467,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                        seconds=time.perf_counter() - t0)
     fits.sort(key=lambda q: q[0])
     loops = [lp for lp in boundary_loops(f) if len(lp) >= 6] if f is not None else []
-    best = _best_by_cues(fits, x, v, f, loops, c0, r0)[0]
+    best = best_by_cues(fits, x, v, f, loops, c0, r0, no_rival_m=_TRUNC_M)[0]
     # the turns of the best fit (upside down, turned round, head over) are the commonest near-ties:
     # fit each explicitly so that the margin below counts them
     for name, flip in _VARIANTS[:3]:
@@ -491,7 +476,7 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose, iters=10, sub=400)
             cost_v, inl_v, rms_v = _score(x, tree, s_v, r_v, t_v)
             fits.append((cost_v, s_v, r_v, t_v, inl_v, rms_v, best[6] + f"+{name}"))
-    best, margin, prominence, upright_gap = _best_by_cues(fits, x, v, f, loops, c0, r0, lips=True)
+    best, margin, prominence, upright_gap = best_by_cues(fits, x, v, f, loops, c0, r0, lips=True, no_rival_m=_TRUNC_M)
     cost, s, r, t, inl, rms, method = best
     # z = s R (p - c0) / r0 + t  ->  model = (s / r0) R p + (t - (s / r0) R c0)
     scale = s / r0
@@ -504,58 +489,6 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
                    details={"truncated_cost_mm": round(cost * 1000, 3),
                             "nose_prominence_mm": round(prominence * 1000, 2),
                             "upright_gap_mm": round(upright_gap * 1000, 3), "alternatives": len(fits)})
-
-
-def _cuts_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
-    """Whether a closed mouth's lip contact line is found below the fitted nose (and cut open)."""
-    from scantalk.geometry.face.cut import cut_mouth_open
-
-    _, s, r, t = fit[:4]
-    return cut_mouth_open((s / r0) * (v - c0) @ r.T + t, f) is not None
-
-
-def _best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray | None,
-                  loops: list[np.ndarray], c0: np.ndarray, r0: float, *, lips: bool = False
-                  ) -> tuple[tuple, float, float, float]:
-    """(best fit, margin m, its nose prominence m, upright gap m) by the truncated cost and two cues of an upright face:
-
-    * a mouth opening below the fitted nose counts as :data:`_MOUTH_BONUS_M` less cost (upside
-      down or turned round, none is there); with ``lips``, where no fit has one (a closed mouth),
-      a lip contact line that :func:`~scantalk.geometry.face.cut.cut_mouth_open` can cut open
-      counts the same, tried only on the best fit and the (at most two) fits more than 30 degrees
-      from it that the bonus could put ahead (the cut costs about 0.3 s on a 50k-vertex scan);
-    * a nose that stands out of the cheeks (:func:`~scantalk.geometry.face.features.face_likeness`
-      on the fitted sample): without one (the reference face laid on the back of a head, a dome,
-      an egg) the fit costs up to :data:`_NOSE_PENALTY_M` more.
-
-    The margin is the gap to the best fit whose rotation is more than 30 degrees away; the upright
-    gap the one to the best fit within 20 degrees of the mesh's own axes (0 when that is the best)."""
-    mouth = [bool(loops) and _has_mouth_below_nose(v, f, loops, c0, r0, q) for q in fits]
-    prom = [float(face_likeness(q[1] * x @ q[2].T + q[3])["nose_prominence_m"]) for q in fits]
-    eff = [q[0] - (_MOUTH_BONUS_M if m else 0.0) + _NOSE_PENALTY_M * float(np.clip((0.02 - p) / 0.01, 0.0, 1.0))
-           for q, m, p in zip(fits, mouth, prom)]
-    order = np.argsort(eff, kind="stable")
-    lip_line = [False] * len(fits)
-    if lips and f is not None and not any(mouth):
-        top = int(order[0])
-        rivals = [int(i) for i in order[1:] if eff[i] - eff[top] < _MOUTH_BONUS_M
-                  and rotation_angle_deg(fits[i][2], fits[top][2]) > 30.0][:2]
-        if rivals:
-            for i in [top, *rivals]:
-                if _cuts_below_nose(v, f, c0, r0, fits[i]):
-                    lip_line[i] = True
-                    eff[i] -= _MOUTH_BONUS_M
-            order = np.argsort(eff, kind="stable")
-    bi = int(order[0])
-    best = fits[bi]
-    others = [eff[i] for i in order[1:] if rotation_angle_deg(fits[i][2], best[2]) > 30.0]
-    margin = (min(others) - eff[bi]) if others else _TRUNC_M
-    if mouth[bi] or lip_line[bi]:
-        best = (*best[:6], best[6] + ("+mouth" if mouth[bi] else "+lip-line"))
-    # how much worse the mesh's own axes fit (the best fit within 20 degrees of no rotation)
-    upright = [eff[i] for i in range(len(fits)) if rotation_angle_deg(fits[i][2], np.eye(3)) < 20.0]
-    gap = (min(upright) - eff[bi]) if upright else _TRUNC_M
-    return best, float(margin), prom[bi], float(gap)
 
 
 def _sweep(x: np.ndarray, tree: cKDTree, best: tuple, steps: int = _SWEEP_STEPS) -> list[tuple]:
