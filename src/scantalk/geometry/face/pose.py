@@ -21,7 +21,10 @@ of the surface normalised to unit RMS radius (so nothing depends on the units):
    it is head-sized in m, cm or mm) are refined by trimmed point-to-plane ICP with scale of the
    reference face (:mod:`.reference`, our procedural head) onto the surface, residuals measured
    in the reference's metres;
-5. **confidence** from the fit: the share of reference points within 4 mm of the surface, the
+5. **choice** by the fit's cost and the cues of an upright face (:mod:`.pose_cues`: a mouth below
+   the fitted nose, an opening or, where fits tie on a closed mouth, a lip line that can be cut
+   open; a nose standing out of the cheeks);
+6. **confidence** from the fit: the share of reference points within 6 mm of the surface, the
    trimmed residual and the margin over the best fit with a rotation more than 30 degrees away.
 
 Large meshes are sampled (4,000 points), so the cost does not grow with the vertex count
