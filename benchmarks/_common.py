@@ -31,6 +31,8 @@ __all__ = [
     "rss_mb",
     "peak_rss_mb",
     "format_table",
+    "add_report_args",
+    "shared_mesh_report",
     "WorkerError",
 ]
 
@@ -193,4 +195,31 @@ def print_report(saved: Path, render: Callable[[dict], str], marker: str, *, upd
     print(text)
     if update:
         update_readme(marker, text)
+    return 0
+
+
+def add_report_args(ap: Any, default_json: Path) -> None:
+    """``--json`` (where a measured run goes), ``--from-json`` (print an earlier run), ``--update-readme``."""
+    ap.add_argument("--json", type=Path, default=default_json)
+    ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
+    ap.add_argument("--update-readme", action="store_true", help="write the table between the README's markers")
+
+
+def shared_mesh_report(args: Any, *, measure: Callable[[], dict], render: Callable[[dict], str], marker: str,
+                       note: str, needs: Path) -> int:
+    """The ``main`` of a benchmark over the meshes in ``../shared``: the run of ``--from-json``, or a new
+    one measured into ``--json`` (skipped with a message when ``needs`` is missing); prints
+    ``render(run)`` and, with ``--update-readme``, writes ``note`` and it between the README's markers."""
+    if args.from_json:
+        doc = json.loads(Path(args.from_json).read_text())
+    else:
+        if not Path(needs).is_dir():
+            print(f"skipped: {needs} not found (set SCANTALK_SHARED)")
+            return 0
+        doc = measure()
+        save_json(args.json, doc)
+    text = render(doc)
+    print(text)
+    if args.update_readme:
+        update_readme(marker, f"{note}\n\n{text}")
     return 0

@@ -24,11 +24,12 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import align  # noqa: E402  (the pose benchmark's mesh list and loader)
+import align  # the pose benchmark's mesh list and loader
+from _common import add_report_args, shared_mesh_report
 
 ROOT = Path(__file__).resolve().parents[1]
 TOL = 0.10
-README_BEGIN, README_END = "<!-- face-size:begin -->", "<!-- face-size:end -->"
+README_MARKER = "face-size"  # <!-- face-size:start --> ... <!-- face-size:end --> in the README
 ALIGN_JSON = ROOT / "benchmarks" / "results" / "align.json"
 
 
@@ -91,35 +92,12 @@ def table(doc: dict) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "face_size.json")
-    ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
-    ap.add_argument("--update-readme", action="store_true", help="write the table between the README's markers")
+    add_report_args(ap, ROOT / "benchmarks" / "results" / "face_size.json")
     args = ap.parse_args()
-    if args.from_json:
-        doc = json.loads(args.from_json.read_text())
-    else:
-        if not align.MESHES.is_dir():
-            print(f"skipped: {align.MESHES} not found (set SCANTALK_SHARED)")
-            return 0
-        doc = measure()
-        from scantalk.atomic import atomic_write_text
-
-        atomic_write_text(args.json, json.dumps(doc, indent=1))
-    text = table(doc)
-    print(text)
-    if args.update_readme:
-        readme = ROOT / "README.md"
-        body = readme.read_text()
-        if README_BEGIN not in body or README_END not in body:
-            print(f"README.md has no {README_BEGIN} markers", file=sys.stderr)
-            return 1
-        head, rest = body.split(README_BEGIN, 1)
-        _, tail = rest.split(README_END, 1)
-        note = ("_How much the faces of the pose benchmark differ in size, measured by `python benchmarks/face_size.py` "
-                "into `benchmarks/results/face_size.json`: the limit of sizing a face of unknown units from its "
-                "geometry._")
-        readme.write_text(f"{head}{README_BEGIN}\n{note}\n\n{text}\n{README_END}{tail}")
-    return 0
+    note = ("_How much the faces of the pose benchmark differ in size, measured by `python benchmarks/face_size.py` "
+            "into `benchmarks/results/face_size.json`: the limit of sizing a face of unknown units from its "
+            "geometry._")
+    return shared_mesh_report(args, measure=measure, render=table, marker=README_MARKER, note=note, needs=align.MESHES)
 
 
 if __name__ == "__main__":

@@ -34,7 +34,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import align  # the pose benchmark's mesh folder
-from _common import save_json, update_readme
+from _common import add_report_args, shared_mesh_report
 
 ROOT = Path(__file__).resolve().parents[1]
 README_MARKER = "mouth-cut"  # <!-- mouth-cut:start --> ... <!-- mouth-cut:end --> in the README
@@ -152,31 +152,22 @@ def table(doc: dict[str, Any]) -> str:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--json", type=Path, default=ROOT / "benchmarks" / "results" / "mouth_cut.json")
-    ap.add_argument("--from-json", type=Path, default=None, help="print / write the table of an earlier run")
-    ap.add_argument("--update-readme", action="store_true", help="write the table between the README's markers")
+    add_report_args(ap, ROOT / "benchmarks" / "results" / "mouth_cut.json")
     ap.add_argument("--baseline", type=Path, default=None,
                     help="the JSON of this script run on an earlier version of the code, shown beside this run")
     ap.add_argument("--baseline-label", default="earlier version", help="what --baseline measured (e.g. a git commit)")
     args = ap.parse_args()
-    if args.from_json:
-        doc = json.loads(args.from_json.read_text())
-    else:
-        if not align.MESHES.is_dir():
-            print(f"skipped: {align.MESHES} not found (set SCANTALK_SHARED)")
-            return 0
+
+    def run() -> dict[str, Any]:
         doc = measure()
         if args.baseline:
             base = json.loads(args.baseline.read_text())
             doc["baseline"] = {"label": args.baseline_label, "zipped_slits": base["zipped_slits"], "closed": base["closed"]}
-        save_json(args.json, doc)
-    text = table(doc)
-    print(text)
-    if args.update_readme:
-        note = ("_Measured by `python benchmarks/mouth_cut.py` into `benchmarks/results/mouth_cut.json`; this table "
-                "is printed from that file by `--from-json benchmarks/results/mouth_cut.json --update-readme`._")
-        update_readme(README_MARKER, f"{note}\n\n{text}")
-    return 0
+        return doc
+
+    note = ("_Measured by `python benchmarks/mouth_cut.py` into `benchmarks/results/mouth_cut.json`; this table "
+            "is printed from that file by `--from-json benchmarks/results/mouth_cut.json --update-readme`._")
+    return shared_mesh_report(args, measure=run, render=table, marker=README_MARKER, note=note, needs=align.MESHES)
 
 
 if __name__ == "__main__":

@@ -71,3 +71,21 @@ def test_face_keys_identify_vertex_sets():
     f = np.array([[0, 1, 2], [2, 1, 0], [1, 2, 0], [0, 1, 3]])
     k = T.face_keys(f)
     assert k[0] == k[1] == k[2] and k[3] != k[0]
+
+
+def test_fans_split_along_an_edge_path_and_edge_lengths_for_shortest_paths():
+    from scipy.sparse.csgraph import dijkstra
+
+    v, f = grid_mesh(5)  # vertex id = row * 5 + column
+    path = np.array([10, 11, 12, 13, 14])  # the middle row, edge to edge
+    whole = T.vertex_fans(f).label.reshape(-1, 3)
+    cut = T.vertex_fans(f, split_at=np.stack([path[:-1], path[1:]], 1)).label.reshape(-1, 3)
+    for p in path[1:-1]:
+        at = f == p
+        assert len(np.unique(whole[at])) == 1 and len(np.unique(cut[at])) == 2
+    off = np.setdiff1d(np.arange(25), path)  # vertices off the path keep one fan
+    for p in off[[0, 6, 12, 19]]:
+        assert len(np.unique(cut[f == p])) == 1
+    g = T.edge_length_graph(v, f)
+    assert g.shape == (25, 25) and (g != g.T).nnz == 0 and g.nnz == 2 * T.edge_topology(f).edges.shape[0]
+    assert abs(dijkstra(g, indices=0)[4] - 1.0) < 1e-9  # along the bottom row, 4 edges of 0.25

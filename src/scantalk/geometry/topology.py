@@ -39,6 +39,7 @@ __all__ = [
     "non_manifold_vertices",
     "VertexFans",
     "vertex_fans",
+    "edge_length_graph",
     "inconsistent_edges",
     "orientation_flips",
     "face_areas",
@@ -284,12 +285,14 @@ class VertexFans:
     first_corner: np.ndarray
 
 
-def vertex_fans(faces: np.ndarray, topo: EdgeTopology | None = None) -> VertexFans:
+def vertex_fans(faces: np.ndarray, topo: EdgeTopology | None = None, *,
+                split_at: np.ndarray | None = None) -> VertexFans:
     """Group the corners of every vertex into fans (faces connected through edges at the vertex).
 
     Every edge links, for each of its two end vertices, the corners of its faces at that
     vertex (consecutive faces of a non-manifold edge are chained, so all faces on one edge
-    share a fan).
+    share a fan). ``split_at`` (K, 2) vertex pairs: edges that link nothing, as if the surface
+    were cut along them (an edge path then splits the fans of its inner vertices in two).
     """
     faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
     nf = faces.shape[0]
@@ -311,12 +314,26 @@ def vertex_fans(faces: np.ndarray, topo: EdgeTopology | None = None) -> VertexFa
     order = np.argsort(edge_id * 2 + end, kind="stable")
     e_s, v_s, c_s = edge_id[order], vert[order], corner[order]
     same = (e_s[1:] == e_s[:-1]) & (v_s[1:] == v_s[:-1])
+    if split_at is not None and len(split_at):
+        n_v = int(max(topo.edges.max(), np.max(split_at))) + 1
+        pairs = np.sort(np.asarray(split_at, dtype=np.int64).reshape(-1, 2), axis=1)
+        cut = np.isin(topo.edges[:, 0] * n_v + topo.edges[:, 1], pairs[:, 0] * n_v + pairs[:, 1])
+        same &= ~cut[e_s[:-1]]
     rows, cols = c_s[:-1][same], c_s[1:][same]
     n = nf * 3
     graph = sp.coo_matrix((np.ones(rows.size, np.int8), (rows, cols)), shape=(n, n))
     _, label = connected_components(graph, directed=False)
     _, first = np.unique(label, return_index=True)
     return VertexFans(label.astype(np.int64), first.astype(np.int64))
+
+
+def edge_length_graph(vertices: np.ndarray, faces: np.ndarray) -> sp.csr_matrix:
+    """(V, V) symmetric sparse graph of the edges of ``faces`` weighted by their length (for
+    shortest paths along the surface with ``scipy.sparse.csgraph``); V = ``len(vertices)``."""
+    e = edge_topology(faces).edges
+    w = np.linalg.norm(vertices[e[:, 0]] - vertices[e[:, 1]], axis=1)
+    n = len(vertices)
+    return sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
 
 
 def inconsistent_edges(faces: np.ndarray, topo: EdgeTopology | None = None) -> int:

@@ -20,10 +20,10 @@ from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.sparse.csgraph import dijkstra
 
 from scantalk.geometry.face.features import lip_line, mouth_opening_loop, nose_tip
+from scantalk.geometry.topology import edge_length_graph, vertex_fans
 
 __all__ = ["MouthCut", "cut_mouth_open"]
 
@@ -70,16 +70,9 @@ class MouthCut:
                 "width_mm": round(self.width_mm, 1)}
 
 
-def _edge_graph(v: np.ndarray, f: np.ndarray) -> sp.csr_matrix:
-    e = np.unique(np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1), axis=0)
-    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    n = len(v)
-    return sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
-
-
 def _contact_path(v: np.ndarray, f: np.ndarray, line: np.ndarray) -> np.ndarray | None:
     """Shortest edge paths joining consecutive lip-line vertices, loops erased: one simple path (or None)."""
-    graph = _edge_graph(v, f)
+    graph = edge_length_graph(v, f)
     gaps = np.linalg.norm(np.diff(v[line], axis=0), axis=1)
     _, pred = dijkstra(graph, indices=line[:-1], return_predecessors=True, limit=4.0 * float(gaps.max()) + 1e-9)
     path = [int(line[0])]
@@ -107,37 +100,31 @@ def _contact_path(v: np.ndarray, f: np.ndarray, line: np.ndarray) -> np.ndarray 
 
 
 def _fan_sides(f: np.ndarray, path: np.ndarray) -> tuple[list[np.ndarray], list[np.ndarray]] | None:
-    """For each inner vertex of an edge path, its incident faces left and right of the path (the
-    fan around the vertex split at its two path edges; left: the side of the faces that traverse
-    the incoming edge forwards). None where a fan does not split in two (a boundary or non-manifold
-    vertex, a path that is not simple)."""
-    n = int(f.max()) + 1
-    incidence = sp.csr_matrix((np.ones(f.size), (f.reshape(-1), np.repeat(np.arange(len(f)), 3))), shape=(n, len(f)))
+    """For each inner vertex of an edge path, its incident faces left and right of the path: its fan
+    split at the path's two edges there (:func:`~scantalk.geometry.topology.vertex_fans` with the
+    path's edges cut); left is the side of the face that traverses the incoming edge forwards.
+    None where a fan does not split in two (a boundary or non-manifold vertex, a degenerate face)."""
+    inner = path[1:-1]
+    near = np.flatnonzero(np.isin(f, inner).any(axis=1))  # the faces around the inner vertices
+    tri = f[near]
+    fans = vertex_fans(tri, split_at=np.stack([path[:-1], path[1:]], axis=1)).label.reshape(-1, 3)
     left: list[np.ndarray] = []
     right: list[np.ndarray] = []
-    for a, p, b in zip(path[:-2], path[1:-1], path[2:], strict=True):
-        fs = incidence[p].indices
-        tri = f[fs]
-        if (tri == p).sum() != len(fs):  # a degenerate face repeats p
+    for a, p in zip(path[:-2], inner, strict=True):
+        at = tri == p
+        rows = np.flatnonzero(at.any(axis=1))
+        if at[rows].sum() != len(rows):  # a degenerate face repeats p
             return None
-        # faces around p are joined across their spokes (p, w), except the path's edges (p, a), (p, b)
-        spokes, link = np.unique(tri[tri != p].reshape(-1, 2), return_inverse=True)
-        link = link.reshape(-1, 2)
-        face_of = np.repeat(np.arange(len(fs)), 2)
-        keep = ~np.isin(spokes[link.reshape(-1)], (a, b))
-        graph = sp.coo_matrix((np.ones(int(keep.sum())), (face_of[keep], len(fs) + link.reshape(-1)[keep])),
-                              shape=(len(fs) + len(spokes),) * 2)
-        _, label = connected_components(graph, directed=False)
-        label = label[:len(fs)]
+        label = fans[rows][at[rows]]
         if len(np.unique(label)) != 2:
             return None
         # the face with the directed edge a -> p is on the left of the path
-        fwd = ((tri == a) & (np.roll(tri, -1, axis=1) == p)).any(axis=1)
+        fwd = ((tri[rows] == a) & (np.roll(tri[rows], -1, axis=1) == p)).any(axis=1)
         if fwd.sum() != 1:
             return None
         on_left = label == label[np.flatnonzero(fwd)[0]]
-        left.append(fs[on_left])
-        right.append(fs[~on_left])
+        left.append(near[rows[on_left]])
+        right.append(near[rows[~on_left]])
     return left, right
 
 
@@ -161,18 +148,18 @@ def cut_mouth_open(vertices: np.ndarray, faces: np.ndarray) -> MouthCut | None:
     if line is None or float(np.ptp(v[line, 1])) > _MAX_LINE_RISE_M:
         return None
     # the edge graph of the faces around the line only (the cost must not grow with the scan)
-    c = v[f].mean(axis=1)
+    centroid = v[f].mean(axis=1)
     lo, hi = v[line].min(axis=0) - 0.015, v[line].max(axis=0) + 0.015
-    path = _contact_path(v, f[((c[:, :2] > lo[:2]) & (c[:, :2] < hi[:2])).all(axis=1)], line)
+    path = _contact_path(v, f[((centroid[:, :2] > lo[:2]) & (centroid[:, :2] < hi[:2])).all(axis=1)], line)
     if path is None or len(path) < 4 or float(np.ptp(v[path, 1])) > _MAX_LINE_RISE_M:
         return None
     sides = _fan_sides(f, path)
     if sides is None:
         return None
     left, right = sides
-    centroid_y = v[f, 1].mean(axis=1)
     # the side whose faces lie lower is the lower lip: it moves to the copies
-    lower_left = np.mean([centroid_y[fs].mean() for fs in left]) < np.mean([centroid_y[fs].mean() for fs in right])
+    y = centroid[:, 1]
+    lower_left = np.mean([y[fs].mean() for fs in left]) < np.mean([y[fs].mean() for fs in right])
     moving = left if lower_left else right
     split = path[1:-1]
     new_faces = f.copy()

@@ -30,10 +30,11 @@ from itertools import pairwise
 
 import numpy as np
 import scipy.sparse as sp
+from scipy.sparse.csgraph import dijkstra
 
 from scantalk.errors import MeshError
 from scantalk.geometry.face.surface import plane_section
-from scantalk.geometry.topology import boundary_loops
+from scantalk.geometry.topology import boundary_loops, edge_length_graph
 
 __all__ = [
     "MouthFrame",
@@ -433,12 +434,7 @@ def lip_line(v: np.ndarray, nose: np.ndarray, faces: np.ndarray | None = None, h
 def _same_side_chain(v: np.ndarray, faces: np.ndarray, picks: list[np.ndarray]) -> list[int]:
     """One vertex per column, the chain shortest along the surface: at a groove the nearest vertex
     can lie on either lip, and two on opposite lips are joined only around the inside of the mouth."""
-    from scipy.sparse.csgraph import dijkstra
-
-    e = np.unique(np.sort(np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]]), axis=1), axis=0)
-    w = np.linalg.norm(v[e[:, 0]] - v[e[:, 1]], axis=1)
-    n = len(v)
-    graph = sp.coo_matrix((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)).tocsr()
+    graph = edge_length_graph(v, faces)
     cost = [np.zeros(len(picks[0]))]
     back = []
     for a, b in pairwise(picks):
