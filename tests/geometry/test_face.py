@@ -305,6 +305,6 @@ def test_a_closed_mouth_breaks_an_upside_down_tie():
     upright = (0.004, 1.0, np.eye(3), np.zeros(3), 0.8, 2.0, "upright")
     upside_down = (0.004, 1.0, flip, nose - flip @ nose, 0.8, 2.0, "upside-down")
     fits = [upside_down, upright]  # the tie goes to the first one listed without the cue
-    assert best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0)[0][6] == "upside-down"
-    best, margin, _, _ = best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, lips=True)
+    assert best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, no_rival_m=0.015)[0][6] == "upside-down"
+    best, margin, _, _ = best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, lips=True, no_rival_m=0.015)
     assert best[6] == "upright+lip-line" and margin > 0.0009

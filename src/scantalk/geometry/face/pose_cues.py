@@ -29,23 +29,26 @@ def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
 
 
+def _model_frame(v: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> np.ndarray:
+    """The mesh's vertices where ``fit`` puts them in the model frame."""
+    _, s, r, t = fit[:4]
+    return (s / r0) * (v - c0) @ r.T + t
+
+
 def has_mouth_below_nose(v: np.ndarray, f: np.ndarray, loops: list[np.ndarray], c0: np.ndarray, r0: float,
                          fit: tuple) -> bool:
     """Whether a mouth-opening loop lies below the fitted nose."""
-    _, s, r, t = fit[:4]
-    model = (s / r0) * (v - c0) @ r.T + t
-    return mouth_opening_loop(model, f, reference_face().nose_tip, loops=loops) is not None
+    return mouth_opening_loop(_model_frame(v, c0, r0, fit), f, reference_face().nose_tip, loops=loops) is not None
 
 
 def cuts_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
     """Whether a closed mouth's lip contact line is found below the fitted nose (and cut open)."""
-    _, s, r, t = fit[:4]
-    return cut_mouth_open((s / r0) * (v - c0) @ r.T + t, f) is not None
+    return cut_mouth_open(_model_frame(v, c0, r0, fit), f) is not None
 
 
 def best_by_cues(fits: list[tuple], x: np.ndarray, v: np.ndarray, f: np.ndarray | None,
                  loops: list[np.ndarray], c0: np.ndarray, r0: float, *, lips: bool = False,
-                 no_rival_m: float = 0.015) -> tuple[tuple, float, float, float]:
+                 no_rival_m: float) -> tuple[tuple, float, float, float]:
     """(best fit, margin m, its nose prominence m, upright gap m) by the truncated cost and two cues of an upright face:
 
     * a mouth opening below the fitted nose counts as :data:`_MOUTH_BONUS_M` less cost (upside
