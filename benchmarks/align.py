@@ -266,6 +266,36 @@ def summarise(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+FAILURE_CAUSES = (
+    ("scale only, arbitrary factor (no unit to snap to: the face's own size decides)",
+     lambda c: c["rot_err_deg"] <= ROT_TOL_DEG and c["kind"] == "x"),
+    ("scale only, m / cm / mm", lambda c: c["rot_err_deg"] <= ROT_TOL_DEG and c["kind"] != "x"),
+    ("rotation 10-15 deg", lambda c: ROT_TOL_DEG < c["rot_err_deg"] <= 15.0),
+    ("rotation 15-135 deg", lambda c: 15.0 < c["rot_err_deg"] <= 135.0),
+    ("rotation over 135 deg (upside down, turned round)", lambda c: c["rot_err_deg"] > 135.0),
+)
+
+
+def failure_causes(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Every failed case under the first cause of :data:`FAILURE_CAUSES` it matches, with the share
+    of all cases and the meshes it happens on most."""
+    cases = [(r["name"], c) for r in results for c in r["cases"]]
+    failed = [(name, c) for name, c in cases if not c["ok"]]
+    out = []
+    for label, test in FAILURE_CAUSES:
+        hit = [(name, c) for name, c in failed if test(c)]
+        failed = [(name, c) for name, c in failed if not test(c)]
+        by_mesh: dict[str, int] = {}
+        for name, _ in hit:
+            by_mesh[name] = by_mesh.get(name, 0) + 1
+        top = sorted(by_mesh.items(), key=lambda kv: (-kv[1], kv[0]))[:3]
+        out.append({"cause": label, "cases": len(hit), "share": len(hit) / max(len(cases), 1),
+                    "with_rotation_also_wrong": sum(c["scale_err"] > SCALE_TOL for _, c in hit
+                                                    if c["rot_err_deg"] > ROT_TOL_DEG),
+                    "most_on": [{"mesh": n, "cases": k} for n, k in top]})
+    return out
+
+
 def markdown(data: dict[str, Any]) -> str:
     lines = ["| meshes | n | cases | rotation error median / p95 | scale error median | within 10 deg and 10 % "
              "| failed | of which unsure | confident but wrong | s per case |",
@@ -291,6 +321,13 @@ def markdown(data: dict[str, Any]) -> str:
     if weak:
         listed = ", ".join(f"{name} ({100 * ok:.0f} %)" for ok, name in weak)
         lines += ["", f"Meshes within the bounds on under 80 % of their poses: {listed}."]
+    causes = failure_causes(data["meshes"])
+    lines += ["", "Failed cases by cause (each under the first that applies):", "",
+              "| cause | cases | of all cases | also scale wrong | most on |", "|---|---:|---:|---:|---|"]
+    for c in causes:
+        most = ", ".join(f"{m['mesh']} ({m['cases']})" for m in c["most_on"])
+        also = c["with_rotation_also_wrong"] if c["cause"].startswith("rotation") else "-"
+        lines.append(f"| {c['cause']} | {c['cases']} | {100 * c['share']:.1f} % | {also} | {most} |")
     cal = data["settings"].get("calibrated_on")
     if cal:
         lines += ["", (f"The confidence ramps were calibrated on a run with {cal} (other rotations than "

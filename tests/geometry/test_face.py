@@ -308,3 +308,26 @@ def test_a_closed_mouth_breaks_an_upside_down_tie():
     assert best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, no_rival_m=0.015)[0][6] == "upside-down"
     best, margin, _, _ = best_by_cues(fits, v, v, f, [], np.zeros(3), 1.0, lips=True, no_rival_m=0.015)
     assert best[6] == "upright+lip-line" and margin > 0.0009
+
+
+def test_a_mouth_opening_counts_only_with_the_mesh_nose_above_it():
+    """The mouth cue of the pose fit: a head turned upside down about its own mouth puts the opening
+    just where an upright mouth lies below the reference nose, but the mesh's nose is then below it, so
+    the cue must not count it (an open smile's poor upside-down fit took the bonus that way)."""
+    from scantalk.geometry.face.features import mouth_opening_loop
+    from scantalk.geometry.face.pose_cues import has_mouth_below_nose
+    from scantalk.geometry.topology import boundary_loops
+
+    head = procedural_head(seed=3, resolution=3000)
+    v, f = head.vertices, head.faces
+    loops = [lp for lp in boundary_loops(f) if len(lp) >= 6]
+    mouth = v[mouth_opening_loop(v, f)].mean(axis=0)
+    flip = Rotation.from_euler("z", 180, degrees=True).as_matrix()
+    upright = (0.004, 1.0, np.eye(3), np.zeros(3))
+    about_mouth = (0.004, 1.0, flip, mouth - flip @ mouth)
+    turned = v @ flip.T + (mouth - flip @ mouth)
+    # the opening alone passes the reference-frame test in both poses ...
+    assert mouth_opening_loop(turned, f, reference_face().nose_tip, loops=loops) is not None
+    # ... the mesh's own nose tells them apart
+    assert has_mouth_below_nose(v, f, loops, np.zeros(3), 1.0, upright)
+    assert not has_mouth_below_nose(v, f, loops, np.zeros(3), 1.0, about_mouth)

@@ -21,6 +21,8 @@ __all__ = ["best_by_cues", "cuts_below_nose", "has_mouth_below_nose", "rotation_
 
 _MOUTH_BONUS_M = 0.001  # a mouth opening below the fitted nose counts as this much less cost
 _NOSE_PENALTY_M = 0.0015  # no nose standing out of the cheeks costs this much more
+_NOSE_SEARCH_M = 0.07  # the mesh's nose is looked for this far above and below a mouth opening
+_MIDLINE_M = 0.012  # ... within this distance of the opening's centre across the face
 
 
 def rotation_angle_deg(a: np.ndarray, b: np.ndarray) -> float:
@@ -37,8 +39,19 @@ def _model_frame(v: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> np.nda
 
 def has_mouth_below_nose(v: np.ndarray, f: np.ndarray, loops: list[np.ndarray], c0: np.ndarray, r0: float,
                          fit: tuple) -> bool:
-    """Whether a mouth-opening loop lies below the fitted nose."""
-    return mouth_opening_loop(_model_frame(v, c0, r0, fit), f, reference_face().nose_tip, loops=loops) is not None
+    """Whether a mouth-opening loop lies below the fitted nose, with the mesh's own nose above it.
+
+    The loop is looked for below the reference face's nose; the mesh's front-most point on the midline
+    within :data:`_NOSE_SEARCH_M` of the loop must then lie above the loop's centre: on a poor fit of a
+    face turned upside down (an open smile), an eye or the mouth itself can land below the reference
+    nose, but the mesh's own nose is then below the "mouth"."""
+    mv = _model_frame(v, c0, r0, fit)
+    loop = mouth_opening_loop(mv, f, reference_face().nose_tip, loops=loops)
+    if loop is None:
+        return False
+    c = mv[loop].mean(axis=0)
+    near = (np.abs(mv[:, 0] - c[0]) < _MIDLINE_M) & (np.abs(mv[:, 1] - c[1]) < _NOSE_SEARCH_M)
+    return bool(near.any()) and bool(mv[near][np.argmax(mv[near, 2]), 1] > c[1])
 
 
 def cuts_below_nose(v: np.ndarray, f: np.ndarray, c0: np.ndarray, r0: float, fit: tuple) -> bool:
