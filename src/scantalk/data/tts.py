@@ -67,12 +67,30 @@ class Voice:
         return f"{self.name.replace('+', '_')}_r{self.rate}_p{self.pitch}_g{self.range}"
 
 
+@dataclass(frozen=True)
+class NeuralVoice:
+    """A neural TTS speaker (:mod:`scantalk.data.neural_tts`): the voice ``name`` and its VITS
+    sampling parameters: ``length_scale`` (> 1 speaks slower), ``noise_scale`` (timbre variation),
+    ``noise_w`` (duration variation)."""
+
+    name: str = "piper:en_US-joe-medium"
+    length_scale: float = 1.0
+    noise_scale: float = 0.667
+    noise_w: float = 0.8
+
+    @property
+    def key(self) -> str:
+        """A file-name-safe identifier of this speaker."""
+        return (f"{self.name.replace(':', '_')}_l{self.length_scale:.2f}_n{self.noise_scale:.2f}"
+                f"_w{self.noise_w:.2f}")
+
+
 @dataclass
 class Utterance:
     """Synthesised speech: ``audio`` (N,) float32 in [-1, 1] at ``sample_rate`` Hz and its ``phones``."""
 
     text: str
-    voice: Voice
+    voice: Voice | NeuralVoice
     audio: np.ndarray
     sample_rate: int
     phones: list[Phone] = field(default_factory=list)
