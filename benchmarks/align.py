@@ -37,6 +37,7 @@ import os
 import platform
 import sys
 import time
+from collections import Counter
 from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
@@ -278,20 +279,19 @@ FAILURE_CAUSES = (
 
 def failure_causes(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     """Every failed case under the first cause of :data:`FAILURE_CAUSES` it matches, with the share
-    of all cases and the meshes it happens on most."""
+    of all cases, how many of them also have the scale wrong, and the meshes it happens on most."""
     cases = [(r["name"], c) for r in results for c in r["cases"]]
-    failed = [(name, c) for name, c in cases if not c["ok"]]
+    hits: dict[str, list[tuple[str, dict]]] = {label: [] for label, _ in FAILURE_CAUSES}
+    for name, c in cases:
+        if not c["ok"]:
+            label = next((lab for lab, test in FAILURE_CAUSES if test(c)), None)
+            if label is not None:
+                hits[label].append((name, c))
     out = []
-    for label, test in FAILURE_CAUSES:
-        hit = [(name, c) for name, c in failed if test(c)]
-        failed = [(name, c) for name, c in failed if not test(c)]
-        by_mesh: dict[str, int] = {}
-        for name, _ in hit:
-            by_mesh[name] = by_mesh.get(name, 0) + 1
-        top = sorted(by_mesh.items(), key=lambda kv: (-kv[1], kv[0]))[:3]
+    for label, hit in hits.items():
+        top = sorted(Counter(name for name, _ in hit).items(), key=lambda kv: (-kv[1], kv[0]))[:3]
         out.append({"cause": label, "cases": len(hit), "share": len(hit) / max(len(cases), 1),
-                    "with_rotation_also_wrong": sum(c["scale_err"] > SCALE_TOL for _, c in hit
-                                                    if c["rot_err_deg"] > ROT_TOL_DEG),
+                    "scale_also_wrong": sum(c["scale_err"] > SCALE_TOL for _, c in hit),
                     "most_on": [{"mesh": n, "cases": k} for n, k in top]})
     return out
 
@@ -326,7 +326,7 @@ def markdown(data: dict[str, Any]) -> str:
               "| cause | cases | of all cases | also scale wrong | most on |", "|---|---:|---:|---:|---|"]
     for c in causes:
         most = ", ".join(f"{m['mesh']} ({m['cases']})" for m in c["most_on"])
-        also = c["with_rotation_also_wrong"] if c["cause"].startswith("rotation") else "-"
+        also = c["scale_also_wrong"] if c["cause"].startswith("rotation") else "-"  # scale-only: all of them
         lines.append(f"| {c['cause']} | {c['cases']} | {100 * c['share']:.1f} % | {also} | {most} |")
     cal = data["settings"].get("calibrated_on")
     if cal:

@@ -20,6 +20,7 @@ from functools import lru_cache
 import numpy as np
 
 from scantalk.data.alignments import PhoneInterval
+from scantalk.data.audio import load_audio_array
 from scantalk.errors import AudioError
 
 __all__ = ["aligner_available", "force_align", "normalise_words", "unknown_words"]
@@ -71,8 +72,8 @@ def force_align(audio: np.ndarray, sample_rate: int, text: str, *, source: str =
     """Align ``text`` to ``audio``: every phone and pause with its times (s), in time order.
 
     Args:
-        audio: (N,) mono samples in [-1, 1].
-        sample_rate: Hz (resampled to 16 kHz with soxr when different).
+        audio: (N,) mono samples in [-1, 1] (or any layout :func:`~scantalk.data.audio.load_audio_array` takes).
+        sample_rate: Hz (resampled to 16 kHz when different).
         text: the words spoken (punctuation and case are ignored).
         source: name of the audio in error messages.
 
@@ -88,9 +89,7 @@ def force_align(audio: np.ndarray, sample_rate: int, text: str, *, source: str =
         import pocketsphinx
     except ImportError:
         raise AudioError("forced alignment needs pocketsphinx: pip install 'scantalk[align]'") from None
-    a = np.asarray(audio, dtype=np.float32).reshape(-1)
-    if a.size == 0 or not np.isfinite(a).all():
-        raise AudioError(f"{source}: no audio to align (empty or not finite)")
+    a = load_audio_array(audio, sample_rate, _RATE, name=source)  # mono float32 at 16 kHz; empty / NaN refused
     peak = float(np.max(np.abs(a)))
     if peak <= 1e-4:
         raise AudioError(f"{source}: the audio is silent, nothing to align")
@@ -100,10 +99,6 @@ def force_align(audio: np.ndarray, sample_rate: int, text: str, *, source: str =
     unknown = unknown_words(text)
     if unknown:
         raise AudioError(f"{source}: not in the pronunciation dictionary, cannot align: {', '.join(unknown)}")
-    if sample_rate != _RATE:
-        import soxr
-
-        a = np.asarray(soxr.resample(a, sample_rate, _RATE, quality="HQ"), dtype=np.float32)
     # silence around the clip: speech that runs to the last sample leaves the phone search no frame to end in
     pad = np.zeros(int(_PAD_S * _RATE), np.float32)
     pcm = (np.clip(np.concatenate([pad, a, pad]) * (0.7 / peak), -1.0, 1.0) * 32767).astype(np.int16).tobytes()

@@ -17,6 +17,7 @@ from functools import lru_cache
 import numpy as np
 
 from scantalk.constants import SAMPLE_RATE
+from scantalk.data.audio import load_audio_array
 from scantalk.data.forced_align import aligner_available, force_align, unknown_words
 from scantalk.data.tts import NeuralVoice, Phone, Utterance
 from scantalk.errors import AudioError
@@ -59,7 +60,7 @@ def synthesize_neural(text: str, voice: NeuralVoice | None = None, *, sample_rat
     Args:
         text: English text (words outside CMUdict cannot be aligned).
         voice: the sampling parameters; default :class:`~scantalk.data.tts.NeuralVoice`.
-        sample_rate: rate of the returned audio in Hz (the voice renders 22.05 kHz; soxr resamples).
+        sample_rate: rate of the returned audio in Hz (the voice renders 22.05 kHz; resampled).
 
     Returns:
         an :class:`~scantalk.data.tts.Utterance` whose ``phones`` are ARPAbet symbols (``SIL`` for
@@ -77,13 +78,7 @@ def synthesize_neural(text: str, voice: NeuralVoice | None = None, *, sample_rat
     for attempt in range(_ATTEMPTS):
         raw, native = engine.create(text, length_scale=voice.length_scale, noise_scale=voice.noise_scale,
                                     noise_w=voice.noise_w)
-        raw = np.asarray(raw, dtype=np.float32).reshape(-1)
-        if raw.size == 0 or not np.isfinite(raw).all():
-            raise AudioError(f"the neural voice produced no usable audio for {text!r}")
-        if native != sample_rate:
-            import soxr
-
-            raw = np.asarray(soxr.resample(raw, native, sample_rate, quality="HQ"), dtype=np.float32)
+        raw = load_audio_array(np.asarray(raw), native, sample_rate, name=f"the neural voice's audio for {text[:40]!r}")
         peak = float(np.max(np.abs(raw)))
         audio = np.clip(raw * (0.9 / peak) if peak > 0.9 else raw, -1.0, 1.0).astype(np.float32)
         try:
