@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from scantalk.constants import SAMPLE_RATE
+from scantalk.data.audio import load_audio_array
 from scantalk.errors import AudioError
 
 #: English base voices of espeak-ng's own (non-MBROLA) voice set ("en" is British English)
@@ -138,14 +139,6 @@ def espeak_available() -> bool:
         return False
 
 
-def _resample(audio: np.ndarray, src: int, dst: int) -> np.ndarray:
-    if src == dst:
-        return audio.astype(np.float32)
-    import soxr
-
-    return np.asarray(soxr.resample(audio.astype(np.float32), src, dst, quality="HQ"), dtype=np.float32)
-
-
 def synthesize(text: str, voice: Voice | None = None, *, sample_rate: int = SAMPLE_RATE) -> Utterance:
     """Speak ``text`` with espeak-ng and return the audio with its phoneme timings.
 
@@ -175,7 +168,7 @@ def synthesize(text: str, voice: Voice | None = None, *, sample_rate: int = SAMP
     events = header["events"]
     raw = np.frombuffer(pcm, dtype="<i2").astype(np.float32) / 32768.0
     duration = raw.shape[0] / native
-    audio = _resample(raw, native, sample_rate)
+    audio = load_audio_array(raw, native, sample_rate, name=f"espeak-ng ({voice.name})")
     peak = float(np.max(np.abs(audio))) if audio.size else 0.0
     if peak > 0.99:
         audio = audio * (0.99 / peak)
@@ -191,8 +184,7 @@ def synthesize(text: str, voice: Voice | None = None, *, sample_rate: int = SAMP
     phones: list[Phone] = []
     for i, (t, sym, w) in enumerate(starts):
         end = starts[i + 1][0] if i + 1 < len(starts) else duration
-        if end < t:
-            end = t
+        end = max(end, t)
         phones.append(Phone(sym, t, end, w))
     return Utterance(text=text, voice=voice, audio=audio, sample_rate=sample_rate, phones=phones)
 
