@@ -23,8 +23,9 @@ stored (``scale ref = self``: scale error then measures consistency, not absolut
 arbitrary factors are applied. A case succeeds with rotation error <= 10 degrees and scale error
 <= 10 %; it is confident-but-wrong when it fails with the confidence at or above the threshold.
 
-Also: the mouth (found on the aligned file mesh; distance to the 62/66 landmark midpoint where
-landmarks exist), and the alignment time of the 47k-vertex raw scan (target <= 2 s on 2 cores),
+Also: how well the registered families' file frames (the rotation truth of their meshes) agree,
+each subject rigidly fitted to its family's mean shape without the pose fit; the mouth (found on the
+aligned file mesh; distance to the 62/66 landmark midpoint where landmarks exist), and the alignment time of the 47k-vertex raw scan (target <= 2 s on 2 cores),
 with the load average beside every time.
 """
 
@@ -231,6 +232,34 @@ def mouth_checks() -> list[dict[str, Any]]:
     return out
 
 
+FRAME_FAMILIES = (("VOCAset", "vocaset_templates/*.ply"), ("BIWI_6", "biwi6_templates/*.obj"),
+                  ("Multiface", "multiface_templates/*.ply"))
+
+
+def frame_checks() -> list[dict[str, Any]]:
+    """How well the file frames of each registered family agree, independently of the pose fit: every
+    subject's rotation onto its family's mean shape (same topology: rigid fit on all vertices), in
+    degrees. The benchmark's rotation truth for these meshes is their file frame."""
+    from scipy.spatial.transform import Rotation
+
+    from scantalk.geometry.io import read_mesh
+
+    out = []
+    for family, pattern in FRAME_FAMILIES:
+        paths = sorted(glob.glob(str(MESHES / pattern)))
+        verts = np.stack([read_mesh(p).vertices for p in paths])
+        mean = verts.mean(axis=0)
+        mean = mean - mean.mean(axis=0)
+        angles = {}
+        for p, v in zip(paths, verts, strict=True):
+            rot, _ = Rotation.align_vectors(mean, v - v.mean(axis=0))
+            angles[Path(p).stem] = float(np.degrees(rot.magnitude()))
+        a = np.array(list(angles.values()))
+        out.append({"family": family, "subjects": len(paths), "median_deg": float(np.median(a)),
+                    "max_deg": float(a.max()), "per_subject_deg": angles})
+    return out
+
+
 def timing() -> dict[str, Any]:
     from scantalk.geometry.align import estimate_alignment
     from scantalk.geometry.io import read_mesh
@@ -296,6 +325,32 @@ def failure_causes(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     return out
 
 
+def _frames_lines(data: dict[str, Any]) -> list[str]:
+    """The registered families' file-frame agreement beside the fit's error on their meshes."""
+    frames = data.get("frames")
+    if not frames:
+        return []
+    prefix = {"VOCAset": ("FLAME_sample", "FaceTalk_"), "BIWI_6": ("BIWI6_",), "Multiface": ("multiface_",)}
+    parts, worst = [], None
+    for fr in frames:
+        parts.append(f"{fr['family']} median {fr['median_deg']:.1f} deg, max {fr['max_deg']:.1f} deg "
+                     f"({fr['subjects']} subjects)")
+        for r in data["meshes"]:
+            stem = r["name"].removeprefix("BIWI6_").removeprefix("multiface_")
+            if r.get("rotation_ref") == "known frame" and r["name"].startswith(prefix[fr["family"]]) \
+                    and stem in fr["per_subject_deg"]:
+                med = float(np.median([c["rot_err_deg"] for c in r["cases"]]))
+                if worst is None or med > worst[0]:
+                    worst = (med, r["name"], fr["per_subject_deg"][stem], fr["family"])
+    text = ("File frames of the registered families, the rotation truth of their meshes (each subject rigidly fitted "
+            "to its family's mean shape, same topology, no pose fit): " + "; ".join(parts) + ".")
+    if worst is not None:
+        text += (f" The registered mesh with the largest median rotation error, {worst[1]}, is "
+                 f"{worst[2]:.1f} deg from the {worst[3]} mean in its file, and the pose fit's median error on it is "
+                 f"{worst[0]:.1f} deg: the rest is the fit's.")
+    return ["", text]
+
+
 def markdown(data: dict[str, Any]) -> str:
     lines = ["| meshes | n | cases | rotation error median / p95 | scale error median | within 10 deg and 10 % "
              "| failed | of which unsure | confident but wrong | s per case |",
@@ -328,6 +383,7 @@ def markdown(data: dict[str, Any]) -> str:
         most = ", ".join(f"{m['mesh']} ({m['cases']})" for m in c["most_on"])
         also = c["scale_also_wrong"] if c["cause"].startswith("rotation") else "-"  # scale-only: all of them
         lines.append(f"| {c['cause']} | {c['cases']} | {100 * c['share']:.1f} % | {also} | {most} |")
+    lines += _frames_lines(data)
     cal = data["settings"].get("calibrated_on")
     if cal:
         lines += ["", (f"The confidence ramps were calibrated on a run with {cal} (other rotations than "
@@ -351,7 +407,7 @@ def _measure(a: argparse.Namespace) -> dict[str, Any]:
     timing), or with --checks-into only the checks and the timing added to a saved cases run."""
     if a.checks_into:
         data = json.loads(a.checks_into.read_text())
-        data["mouth"], data["timing"] = mouth_checks(), timing()
+        data["mouth"], data["timing"], data["frames"] = mouth_checks(), timing(), frame_checks()
         return data
     cases = mesh_list(a.full)
     if a.only:
@@ -382,7 +438,7 @@ def _measure(a: argparse.Namespace) -> dict[str, Any]:
         old.setdefault("reruns", []).append({"meshes": sorted(names), "machine": data["machine"]})
         data = old
     elif not a.cases_only:
-        data["mouth"], data["timing"] = mouth_checks(), timing()
+        data["mouth"], data["timing"], data["frames"] = mouth_checks(), timing(), frame_checks()
     return data
 
 
