@@ -170,3 +170,111 @@ def build_lowres(src: Path, dst: Path, *, copies: int = 2, val_sequences: int = 
                "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
     atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
     return summary
+
+
+# ------------------------------------------------------------------------------------------ sealed faces
+
+
+def sealed_cut_face(mesh: Mesh) -> tuple[Mesh, np.ndarray] | None:
+    """A slit face as ``scantalk animate`` sees a slit-free one: the slit zipped shut
+    (:func:`scantalk.data.synthetic.transfer.seal_mouth`, same vertices) and cut open again along
+    its lip contact line (:func:`scantalk.geometry.face.cut.cut_mouth_open`).
+
+    Returns (the cut mesh, whose vertices are the face's then K copies of the contact path's
+    vertices; ``sources``: (V + K,) the face vertex whose displacement each cut-mesh vertex takes),
+    or None when no cut is found. The cut moves the faces below the path to the copies, so a copy
+    belongs to the lower lip and the vertex it copies to the upper lip: a path vertex of the slit's
+    upper arc keeps its own motion and its copy takes that of the nearest lower-arc vertex; a
+    lower-arc one gives its copy its own motion and takes the nearest upper-arc vertex's; a path
+    vertex off the slit (skin beyond the corners) moves the same on both sides."""
+    from scipy.spatial import cKDTree
+
+    from scantalk.data.synthetic.transfer import seal_mouth
+    from scantalk.geometry.face.cut import cut_mouth_open
+    from scantalk.geometry.face.features import mouth_opening_loop
+
+    v, f = mesh.vertices, np.asarray(mesh.faces, dtype=np.int64)
+    loop = mouth_opening_loop(v, f)
+    if loop is None or len(loop) < 4:
+        return None
+    sealed = seal_mouth(mesh, loop)
+    cut = cut_mouth_open(sealed.vertices, sealed.faces)
+    if cut is None:
+        return None
+    # the slit's arcs as seal_mouth splits them (at its leftmost and rightmost vertices)
+    i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
+    rolled = np.roll(loop, -i0)
+    k = (i1 - i0) % len(loop)
+    upper, lower = rolled[: k + 1], np.concatenate([rolled[k:], rolled[:1]])
+    if v[upper, 1].mean() < v[lower, 1].mean():
+        upper, lower = lower, upper
+    upper_tree, lower_tree = cKDTree(v[upper]), cKDTree(v[lower])
+    sources = np.concatenate([np.arange(mesh.num_vertices), cut.source])
+    in_upper, in_lower = np.isin(cut.source, upper), np.isin(cut.source, lower)
+    copies = mesh.num_vertices + np.arange(len(cut.source))
+    sources[copies[in_upper]] = lower[lower_tree.query(v[cut.source[in_upper]])[1]]
+    sources[cut.source[in_lower]] = upper[upper_tree.query(v[cut.source[in_lower]])[1]]
+    return Mesh(cut.vertices, cut.faces), sources
+
+
+def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
+    """Write ``dst``: the training split of the lowres dataset ``src`` on its faces sealed and cut
+    open again (:func:`sealed_cut_face`), the ground truth mapped through its ``sources``. Where no cut
+    is found on a decimated face (a full head's mouth is only a few vertices across at 2k vertices),
+    the full-resolution face of ``source`` (the ``scantalk synth`` dataset it was decimated from;
+    default: the one ``src`` names) and its ground truth are used instead; faces cut at neither
+    resolution are left out. The audio files are ``src``'s (no copy); no validation split."""
+    desc = json.loads((src / "dataset.json").read_text())
+    if source is None and desc.get("source"):
+        source = Path(desc["source"])
+    (dst / "meshes").mkdir(parents=True, exist_ok=True)
+    (dst / "sequences").mkdir(parents=True, exist_ok=True)
+    faces: dict[str, tuple[str, Mesh, np.ndarray] | None] = {}  # decimated face -> (mesh key, cut, sources)
+    train: list[str] = []
+    skipped: set[str] = set()
+    full_res: set[str] = set()
+    for name in desc["splits"]["train"]:
+        meta = json.loads((src / "sequences" / name / "meta.json").read_text())
+        key = Path(meta["neutral"]).stem
+        if key not in faces:
+            found = sealed_cut_face(read_mesh(src / meta["neutral"]))
+            mesh_key = f"{key}-sealed"
+            if found is None and source is not None and meta.get("decimated_from"):
+                full_key = Path(meta["decimated_from"]).stem
+                found = sealed_cut_face(read_mesh(source / meta["decimated_from"]))
+                mesh_key = f"{full_key}-sealed"
+                if found is not None:
+                    full_res.add(full_key)
+            faces[key] = None if found is None else (mesh_key, *found)
+            if found is not None and not (dst / "meshes" / f"{mesh_key}.ply").exists():
+                write_mesh(dst / "meshes" / f"{mesh_key}.ply", found[0])
+        if faces[key] is None:
+            skipped.add(key)
+            continue
+        out_name = f"{name}-sealed"
+        out = dst / "sequences" / out_name
+        train.append(out_name)
+        if (out / "meta.json").exists():
+            continue
+        mesh_key, cut, sources = faces[key]
+        if mesh_key == f"{key}-sealed":
+            tpl = read_mesh(src / meta["neutral"]).vertices
+            verts = np.load(src / "sequences" / name / "vertices.npy")
+        else:  # the full-resolution face and the sequence's source ground truth
+            tpl = read_mesh(source / meta["decimated_from"]).vertices
+            verts = np.load(source / "sequences" / name.rsplit("-d", 1)[0] / "vertices.npy")
+        disp = verts.astype(np.float64) - tpl[None]
+        out.mkdir(parents=True, exist_ok=True)
+        atomic_save_npy(out / "vertices.npy", (cut.vertices[None] + disp[:, sources]).astype(np.float32))
+        m = dict(meta)
+        m.update({"neutral": f"meshes/{mesh_key}.ply", "topology": mesh_key,
+                  "audio": str((src / "sequences" / name / meta["audio"]).resolve()),
+                  "vertices": "vertices.npy", "sealed_from": meta["neutral"] if mesh_key == f"{key}-sealed"
+                  else meta["decimated_from"]})
+        atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
+    summary = {"format": "scantalk-generic", "version": 1, "name": "scantalk-synth-lowres-sealed",
+               "splits": {"train": train, "val": [], "test": []}, "source": str(src),
+               "full_resolution_faces": sorted(full_res), "skipped_faces": sorted(skipped),
+               "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
+    atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
+    return summary
