@@ -9,8 +9,10 @@ Stages (all by default, in order; each can be run alone with --stage):
    (``data_piper``, phone timings by forced alignment: the ``voices`` extra).
 2. ``lowres``: both training splits on decimated faces (1.5-2.5k vertices), each sentence written
    twice (clean and augmented speech) and listed once per epoch, in turn
-   (``lowres``, ``lowres_piper``); the validation subset at full resolution, espeak-ng only
-   (``scripts/default_model_data.py``).
+   (``lowres``, ``lowres_piper``); the espeak-ng training split once more on its faces with the
+   mouth slit zipped shut and cut open again along the lip contact line, as ``scantalk animate``
+   sees a slit-free scan (``lowres_sealed``); the validation subset at full resolution, espeak-ng
+   only (``scripts/default_model_data.py``).
 3. ``train``: ``scantalk train configs/default_model.toml`` (frozen offline Whisper tiny.en; model
    selection on the validation split), a fine-tune of the previous default model (git
    ``PREVIOUS_COMMIT``). Resumable: run the stage again to continue.
@@ -61,20 +63,23 @@ def stage_synth(run: Path, sequences: int) -> None:
 
 
 def stage_lowres(run: Path) -> None:
-    from default_model_data import build_lowres
+    from default_model_data import build_lowres, build_sealed
 
     # every training sentence once per epoch and voice, clean or degraded audio in turn
     for name, val in (("", VAL_SEQUENCES), ("_piper", 0)):
         s = build_lowres(run / f"data{name}", run / f"lowres{name}", copies=2, per_epoch=1, val_sequences=val)
         print(f"lowres{name}: {len(s['splits']['train'])} training, {len(s['splits']['val'])} validation sequences")
+    s = build_sealed(run / "lowres", run / "lowres_sealed", source=run / "data")
+    print(f"lowres_sealed: {len(s['splits']['train'])} training sequences ({len(s['full_resolution_faces'])} faces at "
+          f"full resolution, no cut found on {len(s['skipped_faces'])})")
 
 
-PREVIOUS_COMMIT = "adf92c9"  # the default model before this recipe (warm start, speed comparison)
+PREVIOUS_COMMIT = "13ca998"  # the default model before this recipe (warm start, speed comparison)
 
 
 def previous_model(run: Path) -> Path:
-    """The previous default model's files, from git, in ``run/previous_model``."""
-    out = run / "previous_model"
+    """The previous default model's files, from git, in ``run/previous_model_<commit>``."""
+    out = run / f"previous_model_{PREVIOUS_COMMIT}"
     if not (out / "model.safetensors").exists():
         out.mkdir(parents=True, exist_ok=True)
         for f in ("config.json", "model.safetensors"):
@@ -85,7 +90,8 @@ def previous_model(run: Path) -> Path:
 
 
 def _initial_model(run: Path) -> Path:
-    """The starting point: the configured architecture filled from the previous default model.
+    """The starting point: the previous default model, or, where the configured ``temporal_width``
+    differs from its own, the configured architecture filled from it.
 
     :func:`scantalk.train.widen.widen_speech_path` copies the mesh encoder, the decoder and the
     speech path; where the configured ``temporal_width`` is wider than the previous model's, it embeds
@@ -100,10 +106,13 @@ def _initial_model(run: Path) -> Path:
     from scantalk.train.config import load_config
     from scantalk.train.widen import widen_speech_path
 
+    cfg = load_config(CONFIG)
+    prev = previous_model(run)
+    if int(cfg.model.get("temporal_width") or 0) == int(json.loads((prev / "config.json").read_text()).get("temporal_width") or 0):
+        return prev  # same architecture: the previous model's files as they are (frozen tiny.en rebuilt at load)
     out = run / f"init_from_{PREVIOUS_COMMIT}"
     if (out / "model.safetensors").exists():
         return out
-    cfg = load_config(CONFIG)
     torch.manual_seed(cfg.train.seed)
     model = ScanTalk(ScanTalkConfig.from_dict(dict(cfg.model)))
     widen_speech_path(load_model(previous_model(run)), model, noise_std=0.01,
@@ -114,7 +123,9 @@ def _initial_model(run: Path) -> Path:
 
 def stage_train(run: Path, max_steps: int = 0) -> None:
     init = _initial_model(run)
-    cmd = ["scantalk", "train", str(CONFIG), "--out", str(run / "train"), "--no-progress", "--set", f"init_from={init}"]
+    # every core: the automatic choice drops to one thread while other work loads the machine at start
+    cmd = ["scantalk", "train", str(CONFIG), "--out", str(run / "train"), "--no-progress", "--set", f"init_from={init}",
+           "--threads", str(os.cpu_count() or 1)]
     if max_steps:
         cmd += ["--max-steps", str(max_steps)]
     if (run / "train" / "checkpoints" / "last").exists():
@@ -173,17 +184,20 @@ def training_summary(run: Path) -> dict:
     val = [r for r in rows if r["split"] == "val" and r["key"] == "lve"]
     cfg = load_config(CONFIG)
     # the config's datasets, found by folder name in this run (the config points at runs/default)
-    verts, train_n, val_n, aug, neural = [], 0, 0, 0, 0
+    verts, train_n, val_n, aug, neural, sealed, full_res_faces = [], 0, 0, 0, 0, 0, 0
     for ds in cfg.data.datasets:
         folder = run / Path(ds.root).name
         desc = json.loads((folder / "dataset.json").read_text())
-        verts += list(desc.get("vertices", {}).values())
+        full = {f"{k}-sealed" for k in desc.get("full_resolution_faces", [])}  # sealed faces too coarse to cut decimated
+        verts += [n for k, n in desc.get("vertices", {}).items() if k not in full]
+        full_res_faces += len(full)
         train_n += len(desc["splits"]["train"])
         val_n += len(desc["splits"]["val"])
         for name in desc["splits"]["train"]:
             meta = json.loads((folder / "sequences" / name / "meta.json").read_text())
             aug += bool(meta.get("augmentation"))
             neural += str(meta.get("voice", {}).get("name", "")).startswith("piper:")
+            sealed += "sealed_from" in meta
     verts = verts or [0]
     best_meta = json.loads((run / "train" / "checkpoints" / "best" / "trainer_state.json").read_text())
     t = [float(r["time"]) for r in train]
@@ -199,6 +213,8 @@ def training_summary(run: Path) -> dict:
         "val_sequences": val_n,
         "augmented_share": aug / max(train_n, 1),
         "neural_voice_share": neural / max(train_n, 1),
+        "sealed_share": sealed / max(train_n, 1),
+        "sealed_full_resolution_faces": full_res_faces,
         "train_vertices_min": int(min(verts)), "train_vertices_max": int(max(verts)),
         "lr": cfg.optim.lr, "lr_steps": [list(x) for x in cfg.optim.lr_steps], "decode_frames": cfg.train.decode_frames,
         "warm_start": f"the previous default model (git {PREVIOUS_COMMIT})" + (

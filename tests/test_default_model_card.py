@@ -107,3 +107,9 @@ def test_the_sealed_face_sentence_follows_the_numbers_and_the_cuts():
     q["procedural"]["test_unseen_topology"] = {"biwi6/sealed": fam(0.4), "vocaset/sealed": fam(0.5)}
     text = card._sealed_sentence(q)
     assert "spread falls (" in text and "only where it finds a level lip contact line" in text
+    assert "Every training face has a mouth slit" in text
+    # a model trained partly on sealed-and-cut faces says so instead
+    q["training"] = {"sealed_share": 0.25}
+    text = card._sealed_sentence(q)
+    assert "25 % of the training sequences are on faces sealed and cut open again" in text
+    assert "Every training face" not in text

@@ -1,7 +1,8 @@
 """Cut a closed mouth open along its lip contact line, for the model's input only.
 
-Every face the default model was trained on has a mouth slit (a boundary loop between the lips);
-on a face without one (a raw scan, a remesh, a sculpted bust with closed lips) the upper and the
+The default model learned to open a mouth through a slit (a boundary loop between the lips): most of
+its training faces have one, the others are slit faces zipped shut and cut open by this module. On
+a face without one (a raw scan, a remesh, a sculpted bust with closed lips) the upper and the
 lower lip are joined by the surface, the surface operators couple them, and the model hardly
 opens the mouth. :func:`cut_mouth_open` gives the model a slit instead: the edge path along the lip
 contact line (:func:`~scantalk.geometry.face.features.lip_line`, joined by shortest edge paths,
