@@ -24,9 +24,10 @@ arbitrary factors are applied. A case succeeds with rotation error <= 10 degrees
 <= 10 %; it is confident-but-wrong when it fails with the confidence at or above the threshold.
 
 Also: how well the registered families' file frames (the rotation truth of their meshes) agree,
-each subject rigidly fitted to its family's mean shape without the pose fit; the mouth (found on the
-aligned file mesh; distance to the 62/66 landmark midpoint where landmarks exist), and the alignment time of the 47k-vertex raw scan (target <= 2 s on 2 cores),
-with the load average beside every time.
+each subject rigidly fitted to its family's mean shape without the pose fit; the mouth (found on
+the aligned file mesh; distance to the 62/66 landmark midpoint where landmarks exist); and the
+alignment time of the 47k-vertex raw scan (target <= 2 s on 2 cores), with the load average
+beside every time.
 """
 
 from __future__ import annotations

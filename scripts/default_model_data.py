@@ -189,7 +189,7 @@ def sealed_cut_face(mesh: Mesh) -> tuple[Mesh, np.ndarray] | None:
     vertex off the slit (skin beyond the corners) moves the same on both sides."""
     from scipy.spatial import cKDTree
 
-    from scantalk.data.synthetic.transfer import seal_mouth
+    from scantalk.data.synthetic.transfer import seal_mouth, slit_arcs
     from scantalk.geometry.face.cut import cut_mouth_open
     from scantalk.geometry.face.features import mouth_opening_loop
 
@@ -201,11 +201,7 @@ def sealed_cut_face(mesh: Mesh) -> tuple[Mesh, np.ndarray] | None:
     cut = cut_mouth_open(sealed.vertices, sealed.faces)
     if cut is None:
         return None
-    # the slit's arcs as seal_mouth splits them (at its leftmost and rightmost vertices)
-    i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
-    rolled = np.roll(loop, -i0)
-    k = (i1 - i0) % len(loop)
-    upper, lower = rolled[: k + 1], np.concatenate([rolled[k:], rolled[:1]])
+    upper, lower = slit_arcs(v, loop)  # the arcs seal_mouth stitched
     if v[upper, 1].mean() < v[lower, 1].mean():
         upper, lower = lower, upper
     upper_tree, lower_tree = cKDTree(v[upper]), cKDTree(v[lower])
@@ -229,23 +225,21 @@ def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
         source = Path(desc["source"])
     (dst / "meshes").mkdir(parents=True, exist_ok=True)
     (dst / "sequences").mkdir(parents=True, exist_ok=True)
-    faces: dict[str, tuple[str, Mesh, np.ndarray] | None] = {}  # decimated face -> (mesh key, cut, sources)
+    # decimated face -> (mesh key, cut mesh, sources, the face cut, True when it is the full-resolution one)
+    faces: dict[str, tuple[str, Mesh, np.ndarray, Mesh, bool] | None] = {}
     train: list[str] = []
     skipped: set[str] = set()
-    full_res: set[str] = set()
     for name in desc["splits"]["train"]:
         meta = json.loads((src / "sequences" / name / "meta.json").read_text())
         key = Path(meta["neutral"]).stem
         if key not in faces:
-            found = sealed_cut_face(read_mesh(src / meta["neutral"]))
-            mesh_key = f"{key}-sealed"
+            face, full = read_mesh(src / meta["neutral"]), False
+            found = sealed_cut_face(face)
             if found is None and source is not None and meta.get("decimated_from"):
-                full_key = Path(meta["decimated_from"]).stem
-                found = sealed_cut_face(read_mesh(source / meta["decimated_from"]))
-                mesh_key = f"{full_key}-sealed"
-                if found is not None:
-                    full_res.add(full_key)
-            faces[key] = None if found is None else (mesh_key, *found)
+                face, full = read_mesh(source / meta["decimated_from"]), True
+                found = sealed_cut_face(face)
+            mesh_key = f"{Path(meta['decimated_from']).stem if full else key}-sealed"
+            faces[key] = None if found is None else (mesh_key, *found, face, full)
             if found is not None and not (dst / "meshes" / f"{mesh_key}.ply").exists():
                 write_mesh(dst / "meshes" / f"{mesh_key}.ply", found[0])
         if faces[key] is None:
@@ -256,25 +250,21 @@ def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
         train.append(out_name)
         if (out / "meta.json").exists():
             continue
-        mesh_key, cut, sources = faces[key]
-        if mesh_key == f"{key}-sealed":
-            tpl = read_mesh(src / meta["neutral"]).vertices
-            verts = np.load(src / "sequences" / name / "vertices.npy")
-        else:  # the full-resolution face and the sequence's source ground truth
-            tpl = read_mesh(source / meta["decimated_from"]).vertices
-            verts = np.load(source / "sequences" / name.rsplit("-d", 1)[0] / "vertices.npy")
-        disp = verts.astype(np.float64) - tpl[None]
+        mesh_key, cut, sources, face, full = faces[key]
+        # the full-resolution face takes the sequence's source ground truth
+        seq_dir = source / "sequences" / name.rsplit("-d", 1)[0] if full else src / "sequences" / name
+        disp = np.load(seq_dir / "vertices.npy").astype(np.float64) - face.vertices[None]
         out.mkdir(parents=True, exist_ok=True)
         atomic_save_npy(out / "vertices.npy", (cut.vertices[None] + disp[:, sources]).astype(np.float32))
         m = dict(meta)
         m.update({"neutral": f"meshes/{mesh_key}.ply", "topology": mesh_key,
                   "audio": str((src / "sequences" / name / meta["audio"]).resolve()),
-                  "vertices": "vertices.npy", "sealed_from": meta["neutral"] if mesh_key == f"{key}-sealed"
-                  else meta["decimated_from"]})
+                  "vertices": "vertices.npy", "sealed_from": meta["decimated_from"] if full else meta["neutral"]})
         atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
     summary = {"format": "scantalk-generic", "version": 1, "name": "scantalk-synth-lowres-sealed",
                "splits": {"train": train, "val": [], "test": []}, "source": str(src),
-               "full_resolution_faces": sorted(full_res), "skipped_faces": sorted(skipped),
+               "full_resolution_faces": sorted({e[0].removesuffix("-sealed") for e in faces.values() if e and e[4]}),
+               "skipped_faces": sorted(skipped),
                "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
     atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
     return summary

@@ -115,7 +115,7 @@ def _initial_model(run: Path) -> Path:
         return out
     torch.manual_seed(cfg.train.seed)
     model = ScanTalk(ScanTalkConfig.from_dict(dict(cfg.model)))
-    widen_speech_path(load_model(previous_model(run)), model, noise_std=0.01,
+    widen_speech_path(load_model(prev), model, noise_std=0.01,
                       generator=torch.Generator().manual_seed(cfg.train.seed))
     save_checkpoint(model, out)
     return out

@@ -169,10 +169,9 @@ def synthesize(text: str, voice: Voice | None = None, *, sample_rate: int = SAMP
     raw = np.frombuffer(pcm, dtype="<i2").astype(np.float32) / 32768.0
     duration = raw.shape[0] / native
     audio = load_audio_array(raw, native, sample_rate, name=f"espeak-ng ({voice.name})")
-    peak = float(np.max(np.abs(audio))) if audio.size else 0.0
+    peak = float(np.max(np.abs(audio)))  # load_audio_array refuses empty audio and clips to [-1, 1]
     if peak > 0.99:
-        audio = audio * (0.99 / peak)
-    audio = np.clip(audio, -1.0, 1.0).astype(np.float32)
+        audio = (audio * (0.99 / peak)).astype(np.float32)
     starts: list[tuple[float, str, int]] = []
     word = -1
     for kind, sample, value in events:

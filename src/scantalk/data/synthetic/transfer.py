@@ -206,6 +206,19 @@ def subdivide(mesh: Mesh, *, spread: float = 0.3, shuffle: bool = True, seed: in
     return _finish(mesh, face, bary, new_faces, shuffle, rng)
 
 
+def slit_arcs(vertices: np.ndarray, loop: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The two arcs of a mouth opening's ordered boundary loop, split at its leftmost and rightmost
+    vertices (x = the mouth's width in the model frame), both from the leftmost to the rightmost
+    corner: the arc that follows the leftmost vertex in loop order first. The arcs :func:`seal_mouth`
+    stitches."""
+    v = np.asarray(vertices, dtype=np.float64)
+    loop = np.asarray(loop, dtype=np.int64)
+    i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
+    rolled = np.roll(loop, -i0)
+    k = (i1 - i0) % len(loop)
+    return rolled[: k + 1], np.concatenate([rolled[k:], rolled[:1]])[::-1]
+
+
 def seal_mouth(mesh: Mesh, loop: np.ndarray | None = None) -> Mesh:
     """The same vertices with the mouth opening closed by a strip of triangles (no new vertices).
 
@@ -232,11 +245,7 @@ def seal_mouth(mesh: Mesh, loop: np.ndarray | None = None) -> Mesh:
         loop = mouth_opening_loop(v, f)
     if loop is None or len(loop) < 4:
         raise MeshError("seal_mouth: no mouth opening (a boundary loop below the nose) on this mesh")
-    loop = np.asarray(loop, dtype=np.int64)
-    i0, i1 = int(np.argmin(v[loop, 0])), int(np.argmax(v[loop, 0]))
-    rolled = np.roll(loop, -i0)
-    k = (i1 - i0) % len(loop)
-    upper, lower = rolled[: k + 1], np.concatenate([rolled[k:], rolled[:1]])[::-1]  # both corner -> corner
+    upper, lower = slit_arcs(v, loop)
 
     def progress(arc: np.ndarray) -> np.ndarray:
         step = np.linalg.norm(np.diff(v[arc], axis=0), axis=1)
