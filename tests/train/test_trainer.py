@@ -109,6 +109,41 @@ def test_resume_with_another_best_metric_starts_a_new_record(tiny, tmp_path: Pat
     assert meta["best_metric_name"] == "mve" and meta["step"] == second.step
 
 
+def _val_losses(out: Path) -> dict[int, list[float]]:
+    rows = csv.DictReader((out / "log.csv").open())
+    found: dict[int, list[float]] = {}
+    for r in rows:
+        if r["split"] == "val" and r["key"] == "val_loss":
+            found.setdefault(int(r["step"]), []).append(float(r["value"]))
+    return found
+
+
+def test_resume_on_another_validation_split_re_chooses_the_best_on_it(tiny, tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    first = train(_cfg(tiny, epochs=2, val_every=1), out)
+    old_sha = json.loads((out / "checkpoints" / "last" / "trainer_state.json").read_text())["val_split_sha256"]
+    # resuming on the same split validates nothing twice
+    same = train(_cfg(tiny, epochs=2, val_every=1), out, resume=True)
+    assert same.best_metric == first.best_metric and all(len(v) == 1 for v in _val_losses(out).values())
+    # a dataset more: the validation split changes, so the record set on the old one is re-chosen
+    extra = tmp_path / "extra"
+    extra_info = make_generic_dataset(extra, subjects=("C",), seed=5)
+    cfg = tiny_train_config(*tiny, epochs=3, val_every=1)
+    cfg["data"]["datasets"].append({"kind": "generic", "root": str(extra), "name": "extra",
+                                    "lip_mask": str(extra_info["lip_mask"]), "upper_mask": str(extra_info["upper_mask"])})
+    old_best = json.loads((out / "checkpoints" / "best" / "trainer_state.json").read_text())["step"]
+    second = train(config_from_dict(cfg), out, resume=True)
+    losses = _val_losses(out)
+    # the resumed weights (step 12) and those of best were scored again, on the new split
+    assert len(losses[12]) == 2 and len(losses[old_best]) == 2 and len(losses[second.step]) == 1
+    on_new_split = {step: losses[step][-1] for step in (12, old_best, second.step)}
+    assert second.best_metric == pytest.approx(min(on_new_split.values()))
+    best_step = json.loads((out / "checkpoints" / "best" / "trainer_state.json").read_text())["step"]
+    assert best_step == min(on_new_split, key=on_new_split.get)
+    state = json.loads((out / "checkpoints" / "last" / "trainer_state.json").read_text())
+    assert state["val_split_sha256"] != old_sha
+
+
 def test_lr_schedule_is_followed_and_a_resume_takes_the_config_s_rates(tiny, tmp_path: Path) -> None:
     from scantalk.train.config import OptimConfig
 

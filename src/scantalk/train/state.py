@@ -14,6 +14,7 @@ import dataclasses
 import hashlib
 import json
 import logging
+import math
 import random
 import time
 from pathlib import Path
@@ -27,12 +28,14 @@ from scantalk.atomic import atomic_dir, atomic_write_text
 from scantalk.errors import CheckpointError
 from scantalk.nn.checkpoint import save_checkpoint
 from scantalk.train.config import config_to_dict
+from scantalk.train.data import SplitData, item_name
+from scantalk.train.runlog import RunLog
 
 if TYPE_CHECKING:  # the trainer imports this module
     from scantalk.train.trainer import Trainer
 
 __all__ = ["TRAINER_STATE_VERSION", "existing_checkpoint", "write_checkpoint", "load_last", "trainer_state",
-           "state_dict_sha256"]
+           "state_dict_sha256", "val_split_sha256", "selection_value", "maybe_save_best", "reselect_best"]
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +76,7 @@ def trainer_state(trainer: Trainer) -> tuple[dict[str, torch.Tensor], dict[str, 
         "world_size": trainer.info.world_size,
         "best_metric": trainer.best_metric,
         "best_metric_name": trainer.cfg.train.best_metric,
+        "val_split_sha256": trainer.val_split_sha256,
         "history": trainer.history,
         "skipped": trainer.skipped,
         "epoch_sums": trainer.epoch_sums,
@@ -100,7 +104,8 @@ def write_checkpoint(trainer: Trainer, name: str, *, with_state: bool) -> Path:
         if with_state:
             save_file(tensors, str(tmp / "trainer_state.safetensors"))
         else:
-            meta = {k: meta[k] for k in ("format", "version", "epoch", "step", "best_metric", "best_metric_name", "config_sha256", "saved_at")}
+            meta = {k: meta[k] for k in ("format", "version", "epoch", "step", "best_metric", "best_metric_name",
+                                         "val_split_sha256", "config_sha256", "saved_at")}
         atomic_write_text(tmp / "trainer_state.json", json.dumps(meta, indent=1), fsync=True)
     return target
 
@@ -167,6 +172,7 @@ def load_last(trainer: Trainer) -> bool:
         log.warning("%s: best checkpoint was selected by %s, the config now selects by %s: the next validation "
                     "starts the new record", path, meta.get("best_metric_name"), trainer.cfg.train.best_metric)
         trainer.best_metric = None
+    trainer.resumed_val_split_sha256 = meta.get("val_split_sha256")
     trainer.history = list(meta.get("history", []))
     trainer.skipped = list(meta.get("skipped", []))
     trainer.epoch_sums = {k: float(v) for k, v in dict(meta.get("epoch_sums", {})).items()}
@@ -182,6 +188,60 @@ def load_last(trainer: Trainer) -> bool:
     if trainer.info.is_main:
         log.info("resumed from %s: epoch %d, %d sequences into it, step %d", path, trainer.epoch, trainer.pos_in_epoch, trainer.step)
     return True
+
+
+def val_split_sha256(split: SplitData) -> str:
+    """The identity of a validation split: SHA-256 of each item's dataset label and sequence name."""
+    names = [[label, item_name(item, i)] for i, (item, label) in enumerate(zip(split.items, split.datasets))]
+    return hashlib.sha256(json.dumps(names).encode()).hexdigest()
+
+
+def selection_value(trainer: Trainer, val: dict[str, float]) -> float | None:
+    """The value of ``train.best_metric`` (else ``val_loss``) in a validation result; None if absent or not finite."""
+    value = val.get(trainer.cfg.train.best_metric, val.get("val_loss"))
+    return float(value) if value is not None and math.isfinite(value) else None
+
+
+def maybe_save_best(trainer: Trainer, val: dict[str, float]) -> None:
+    """Write ``checkpoints/best`` when ``val`` beats the record (rank 0)."""
+    value = selection_value(trainer, val)
+    if value is not None and (trainer.best_metric is None or value < trainer.best_metric):
+        trainer.best_metric = value
+        write_checkpoint(trainer, "best", with_state=False)
+
+
+def reselect_best(trainer: Trainer, val: SplitData, feature_cache: Any = None) -> None:
+    """Re-choose ``best`` after resuming on another validation split than the one it was chosen on
+    (a dataset added, sequences changed): the resumed weights and the best checkpoint's are scored on
+    this split, their rows logged at their own steps, and the better one is ``best`` with its value
+    on this split as the record, so later epochs compare like with like (rank 0 only)."""
+    if not trainer.info.is_main:
+        return
+    resumed = trainer.validate(val, feature_cache)
+    trainer.log.write(trainer._rows("val", resumed))
+    current = selection_value(trainer, resumed)
+    best_path = existing_checkpoint(trainer.ckpt_dir / "best")
+    best = None
+    if best_path is not None:
+        meta = json.loads((best_path / "trainer_state.json").read_text(encoding="utf-8"))
+    if best_path is not None and int(meta.get("step", -1)) == trainer.step:
+        best = current  # the resumed weights are the best checkpoint's
+    elif best_path is not None:
+        own = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
+        trainer.model.load_state_dict(load_file(str(best_path / "model.safetensors")), strict=True)
+        scored = trainer.validate(val, feature_cache)
+        trainer.model.load_state_dict(own, strict=True)
+        trainer.log.write(RunLog.rows("val", scored, epoch=int(meta.get("epoch", 0)), step=int(meta.get("step", 0))))
+        best = selection_value(trainer, scored)
+    log.info("validation split changed since the last checkpoint: best %s, resumed %s on the new one", best, current)
+    if best is not None and (current is None or best <= current):
+        trainer.best_metric = best
+        meta.update(best_metric=best, val_split_sha256=trainer.val_split_sha256)
+        atomic_write_text(best_path / "trainer_state.json", json.dumps(meta, indent=1), fsync=True)
+    else:
+        trainer.best_metric = current
+        if current is not None:
+            write_checkpoint(trainer, "best", with_state=False)
 
 
 def state_dict_sha256(model: torch.nn.Module) -> str:

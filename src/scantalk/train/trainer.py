@@ -24,7 +24,8 @@ What one run does (``scantalk train CONFIG``, or :func:`train` from Python):
 
 ``--resume`` continues from ``OUT/checkpoints/last`` after a crash or a kill: the model,
 optimiser, RNG states and the position inside the epoch are restored, so nothing is lost
-beyond the last save, and a resumed run reproduces the uninterrupted one.
+beyond the last save, and a resumed run reproduces the uninterrupted one. Resumed on another
+validation split, ``best`` is re-chosen on the new one (:func:`scantalk.train.state.reselect_best`).
 
 Frozen-encoder mode (``train.frozen_encoder``): the audio encoder is frozen and its features
 are computed once per sequence and cached (:mod:`scantalk.train.features`); only the audio
@@ -83,7 +84,10 @@ from scantalk.train.runlog import RunLog
 from scantalk.train.state import (
     existing_checkpoint,
     load_last,
+    maybe_save_best,
+    reselect_best,
     state_dict_sha256,
+    val_split_sha256,
     write_checkpoint,
 )
 from scantalk.train.step import StepModule, seed_everything, select_device, step_seed
@@ -175,6 +179,8 @@ class Trainer:
         self.step = 0  # optimiser steps
         self.micro_step = 0  # sequences trained (this rank)
         self.best_metric: float | None = None
+        self.val_split_sha256: str | None = None  # the validation split's identity (saved; checked on resume)
+        self.resumed_val_split_sha256: str | None = None
         self.history: list[dict[str, Any]] = []
         self.skipped: list[str] = []
         self.shard_log: list[list[str]] = []
@@ -511,8 +517,10 @@ class Trainer:
         self.log.start(resumed=resumed, epoch=self.epoch, step=self.step,
                        tensorboard_dir=self.out_dir / "tensorboard" if cfg.train.tensorboard else None)
         splits = self._load_splits()
-        if "val" not in splits:
-            splits["val"] = SplitData([], [])
+        splits.setdefault("val", SplitData([], []))
+        self.val_split_sha256 = val_split_sha256(splits["val"])
+        if resumed and self.resumed_val_split_sha256 != self.val_split_sha256 and cfg.train.val_every and splits["val"].items:
+            reselect_best(self, splits["val"], feature_cache)  # the record was set on another split
         if self.info.is_main:
             log.info("training on %d sequences (%d val), %d process(es), device %s",
                      len(splits["train"].items), len(splits["val"].items), self.info.world_size, self.device)
@@ -531,7 +539,7 @@ class Trainer:
                     record.update(val)
                     if self.info.is_main and val:
                         self.log.write(self._rows("val", val))
-                        self._maybe_save_best(val)
+                        maybe_save_best(self, val)
                     barrier(self.info)
                 self.history.append(record)
                 if self.info.is_main:
@@ -574,17 +582,6 @@ class Trainer:
             }
             atomic_write_text(self.out_dir / "summary.json", json.dumps(summary, indent=1, default=float), fsync=True)
         return result
-
-    def _maybe_save_best(self, val: dict[str, float]) -> None:
-        name = self.cfg.train.best_metric
-        value = val.get(name)
-        if value is None:
-            value = val.get("val_loss")
-        if value is None or not math.isfinite(value):
-            return
-        if self.best_metric is None or value < self.best_metric:
-            self.best_metric = float(value)
-            write_checkpoint(self, "best", with_state=False)
 
 
 def train(
