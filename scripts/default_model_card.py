@@ -275,7 +275,9 @@ def card_markdown(q: dict, config: dict) -> str:
         f"to {tr['train_vertices_min']}-{tr['train_vertices_max']} vertices (ground truth transferred exactly), "
         f"{_pct(tr['augmented_share'])} of them with degraded audio (noise, gain, 8 kHz band-limit, reverberation)"
         + _data_variants(tr) + "; "
-        f"validation: {tr['val_sequences']} full-resolution sequences of the validation split, which selected the "
+        f"validation: {tr['val_sequences']} full-resolution sequences of the validation split"
+        + (f" ({tr['val_sealed_sequences']} of them on their face sealed and cut open again)" if tr.get("val_sealed_sequences") else "")
+        + ", which selected the "
         f"checkpoint (`best` by the validation {tr.get('best_metric', 'lve')}); the test split below was never used for selection.",
         f"- **Training**: warm start from {tr['warm_start']}; Adam lr {tr['lr']:g}"
         + "".join(f", {lr:g} from step {st}" for st, lr in tr.get("lr_steps", [])) + f", one sequence per step, a random {tr['decode_frames']}-frame decoder window "

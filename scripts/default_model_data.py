@@ -214,57 +214,64 @@ def sealed_cut_face(mesh: Mesh) -> tuple[Mesh, np.ndarray] | None:
 
 
 def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
-    """Write ``dst``: the training split of the lowres dataset ``src`` on its faces sealed and cut
-    open again (:func:`sealed_cut_face`), the ground truth mapped through its ``sources``. Where no cut
-    is found on a decimated face (a full head's mouth is only a few vertices across at 2k vertices),
-    the full-resolution face of ``source`` (the ``scantalk synth`` dataset it was decimated from;
-    default: the one ``src`` names) and its ground truth are used instead; faces cut at neither
-    resolution are left out. The audio files are ``src``'s (no copy); no validation split."""
+    """Write ``dst``: the training and validation splits of the lowres dataset ``src`` on their faces
+    sealed and cut open again (:func:`sealed_cut_face`), the ground truth mapped through its
+    ``sources``. Where no cut is found on a decimated training face (a full head's mouth is only a
+    few vertices across at 2k vertices), the full-resolution face of ``source`` (the ``scantalk
+    synth`` dataset it was decimated from; default: the one ``src`` names) and its ground truth are
+    used instead; faces cut at neither resolution are left out. The validation faces are already
+    full resolution, so model selection sees slit-free faces as ``scantalk animate`` makes them.
+    The audio files are ``src``'s (no copy)."""
     desc = json.loads((src / "dataset.json").read_text())
     if source is None and desc.get("source"):
         source = Path(desc["source"])
     (dst / "meshes").mkdir(parents=True, exist_ok=True)
     (dst / "sequences").mkdir(parents=True, exist_ok=True)
-    # decimated face -> (mesh key, cut mesh, sources, the face cut, True when it is the full-resolution one)
+    # face path -> (mesh key, cut mesh, sources, the face cut, True when it is the full-resolution one)
     faces: dict[str, tuple[str, Mesh, np.ndarray, Mesh, bool] | None] = {}
-    train: list[str] = []
+    splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
+    used: dict[str, set[str]] = {"train": set(), "val": set()}  # the sealed meshes each split uses
     skipped: set[str] = set()
-    for name in desc["splits"]["train"]:
-        meta = json.loads((src / "sequences" / name / "meta.json").read_text())
-        key = Path(meta["neutral"]).stem
-        if key not in faces:
-            face, full = read_mesh(src / meta["neutral"]), False
-            found = sealed_cut_face(face)
-            if found is None and source is not None and meta.get("decimated_from"):
-                face, full = read_mesh(source / meta["decimated_from"]), True
+    for split in ("train", "val"):
+        for name in desc["splits"].get(split, []):
+            seq = src / "sequences" / name
+            meta = json.loads((seq / "meta.json").read_text())
+            key = Path(meta["neutral"]).stem
+            if key not in faces:
+                face, full = read_mesh(src / meta["neutral"]), False
                 found = sealed_cut_face(face)
-            mesh_key = f"{Path(meta['decimated_from']).stem if full else key}-sealed"
-            faces[key] = None if found is None else (mesh_key, *found, face, full)
-            if found is not None and not (dst / "meshes" / f"{mesh_key}.ply").exists():
-                write_mesh(dst / "meshes" / f"{mesh_key}.ply", found[0])
-        if faces[key] is None:
-            skipped.add(key)
-            continue
-        out_name = f"{name}-sealed"
-        out = dst / "sequences" / out_name
-        train.append(out_name)
-        if (out / "meta.json").exists():
-            continue
-        mesh_key, cut, sources, face, full = faces[key]
-        # the full-resolution face takes the sequence's source ground truth
-        seq_dir = source / "sequences" / name.rsplit("-d", 1)[0] if full else src / "sequences" / name
-        disp = np.load(seq_dir / "vertices.npy").astype(np.float64) - face.vertices[None]
-        out.mkdir(parents=True, exist_ok=True)
-        atomic_save_npy(out / "vertices.npy", (cut.vertices[None] + disp[:, sources]).astype(np.float32))
-        m = dict(meta)
-        m.update({"neutral": f"meshes/{mesh_key}.ply", "topology": mesh_key,
-                  "audio": str((src / "sequences" / name / meta["audio"]).resolve()),
-                  "vertices": "vertices.npy", "sealed_from": meta["decimated_from"] if full else meta["neutral"]})
-        atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
+                if found is None and source is not None and meta.get("decimated_from"):
+                    face, full = read_mesh(source / meta["decimated_from"]), True
+                    found = sealed_cut_face(face)
+                mesh_key = f"{Path(meta['decimated_from']).stem if full else key}-sealed"
+                faces[key] = None if found is None else (mesh_key, *found, face, full)
+                if found is not None and not (dst / "meshes" / f"{mesh_key}.ply").exists():
+                    write_mesh(dst / "meshes" / f"{mesh_key}.ply", found[0])
+            if faces[key] is None:
+                skipped.add(key)
+                continue
+            out_name = f"{name}-sealed"
+            out = dst / "sequences" / out_name
+            splits[split].append(out_name)
+            used[split].add(faces[key][0])
+            if (out / "meta.json").exists():
+                continue
+            mesh_key, cut, sources, face, full = faces[key]
+            # the full-resolution face takes the sequence's source ground truth
+            vertices = source / "sequences" / name.rsplit("-d", 1)[0] / "vertices.npy" if full else seq / meta["vertices"]
+            disp = np.load(vertices).astype(np.float64) - face.vertices[None]
+            out.mkdir(parents=True, exist_ok=True)
+            atomic_save_npy(out / "vertices.npy", (cut.vertices[None] + disp[:, sources]).astype(np.float32))
+            m = dict(meta)
+            m.update({"neutral": f"meshes/{mesh_key}.ply", "topology": mesh_key,
+                      "audio": str((seq / meta["audio"]).resolve()),
+                      "vertices": "vertices.npy", "sealed_from": meta["decimated_from"] if full else meta["neutral"]})
+            atomic_write_text(out / "meta.json", json.dumps(m, indent=1))
     summary = {"format": "scantalk-generic", "version": 1, "name": "scantalk-synth-lowres-sealed",
-               "splits": {"train": train, "val": [], "test": []}, "source": str(src),
+               "splits": splits, "source": str(src),
                "full_resolution_faces": sorted({e[0].removesuffix("-sealed") for e in faces.values() if e and e[4]}),
                "skipped_faces": sorted(skipped),
+               "val_faces": sorted(used["val"] - used["train"]),  # full resolution, not a training face
                "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
     atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
     return summary

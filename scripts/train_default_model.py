@@ -184,15 +184,18 @@ def training_summary(run: Path) -> dict:
     val = [r for r in rows if r["split"] == "val" and r["key"] == "lve"]
     cfg = load_config(CONFIG)
     # the config's datasets, found by folder name in this run (the config points at runs/default)
-    verts, train_n, val_n, aug, neural, sealed, full_res_faces = [], 0, 0, 0, 0, 0, 0
+    verts, train_n, val_n, val_sealed, aug, neural, sealed, full_res_faces = [], 0, 0, 0, 0, 0, 0, 0
     for ds in cfg.data.datasets:
         folder = run / Path(ds.root).name
         desc = json.loads((folder / "dataset.json").read_text())
         full = {f"{k}-sealed" for k in desc.get("full_resolution_faces", [])}  # sealed faces too coarse to cut decimated
-        verts += [n for k, n in desc.get("vertices", {}).items() if k not in full]
+        val_only = set(desc.get("val_faces", []))  # full-resolution validation faces
+        verts += [n for k, n in desc.get("vertices", {}).items() if k not in full | val_only]
         full_res_faces += len(full)
         train_n += len(desc["splits"]["train"])
         val_n += len(desc["splits"]["val"])
+        val_sealed += sum("sealed_from" in json.loads((folder / "sequences" / n / "meta.json").read_text())
+                          for n in desc["splits"]["val"])
         for name in desc["splits"]["train"]:
             meta = json.loads((folder / "sequences" / name / "meta.json").read_text())
             aug += bool(meta.get("augmentation"))
@@ -211,6 +214,7 @@ def training_summary(run: Path) -> dict:
         "wall_hours": (t[-1] - t[0]) / 3600.0 if t else 0.0,
         "train_sequences": train_n,
         "val_sequences": val_n,
+        "val_sealed_sequences": val_sealed,
         "augmented_share": aug / max(train_n, 1),
         "neural_voice_share": neural / max(train_n, 1),
         "sealed_share": sealed / max(train_n, 1),

@@ -79,16 +79,31 @@ def test_build_sealed_writes_a_readable_dataset_with_the_mapped_ground_truth(fac
         soundfile.write(str(seq / "audio.wav"), np.zeros(3200, np.float32), 16000)
         (seq / "meta.json").write_text(json.dumps({"neutral": "meshes/head-d0.ply", "topology": "head-d0",
                                                    "audio": "audio.wav", "vertices": "vertices.npy", "fps": 30.0}))
+    # a validation sequence as build_lowres writes it: absolute paths into the full-resolution dataset
+    full = tmp_path / "data"
+    (full / "v0").mkdir(parents=True)
+    write_mesh(full / "head.ply", face)
+    np.save(full / "v0" / "vertices.npy", (face.vertices[None] - disp).astype(np.float32))
+    soundfile.write(str(full / "v0" / "audio.wav"), np.zeros(3200, np.float32), 16000)
+    (src / "sequences" / "v0").mkdir(parents=True)
+    (src / "sequences" / "v0" / "meta.json").write_text(json.dumps(
+        {"neutral": str(full / "head.ply"), "topology": "head", "audio": str(full / "v0" / "audio.wav"),
+         "vertices": str(full / "v0" / "vertices.npy"), "fps": 30.0, "split": "val"}))
     (src / "dataset.json").write_text(json.dumps({"format": "scantalk-generic", "version": 1, "name": "t",
-                                                  "splits": {"train": names, "val": [], "test": []}}))
+                                                  "splits": {"train": names, "val": ["v0"], "test": []}}))
     summary = data.build_sealed(src, tmp_path / "sealed")
     assert summary["splits"]["train"] == [f"{n}-sealed" for n in names] and summary["skipped_faces"] == []
+    assert summary["splits"]["val"] == ["v0-sealed"] and summary["val_faces"] == ["head-sealed"]
     cut, sources = data.sealed_cut_face(face)
     ds = GenericDataset(tmp_path / "sealed")
     s = ds[0]
     assert s.template.shape == (cut.num_vertices, 3) and len(s.faces) == len(cut.faces)
     np.testing.assert_allclose(s.vertices - s.template[None], disp[:, sources], atol=2e-6)
     assert s.audio.shape[0] == 3200
+    sealed = GenericDataset(tmp_path / "sealed")
+    v = sealed.subset(sealed.splits["val"])[0]  # the validation face, sealed and cut the same way
+    assert v.template.shape == (cut.num_vertices, 3)
+    np.testing.assert_allclose(v.vertices - v.template[None], -disp[:, sources], atol=2e-6)
 
 
 def test_a_face_too_coarse_to_cut_falls_back_to_its_full_resolution_source(face, tmp_path):
