@@ -213,15 +213,17 @@ def sealed_cut_face(mesh: Mesh) -> tuple[Mesh, np.ndarray] | None:
     return Mesh(cut.vertices, cut.faces), sources
 
 
-def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
-    """Write ``dst``: the training and validation splits of the lowres dataset ``src`` on their faces
-    sealed and cut open again (:func:`sealed_cut_face`), the ground truth mapped through its
-    ``sources``. Where no cut is found on a decimated training face (a full head's mouth is only a
-    few vertices across at 2k vertices), the full-resolution face of ``source`` (the ``scantalk
-    synth`` dataset it was decimated from; default: the one ``src`` names) and its ground truth are
-    used instead; faces cut at neither resolution are left out. The validation faces are already
-    full resolution, so model selection sees slit-free faces as ``scantalk animate`` makes them.
-    The audio files are ``src``'s (no copy)."""
+def build_sealed(src: Path, dst: Path, source: Path | None = None, *, val: bool = False) -> dict:
+    """Write ``dst``: the training split (and with ``val`` the validation split) of the lowres
+    dataset ``src`` on their faces sealed and cut open again (:func:`sealed_cut_face`), the ground
+    truth mapped through its ``sources``. Where no cut is found on a decimated training face (a full
+    head's mouth is only a few vertices across at 2k vertices), the full-resolution face of
+    ``source`` (the ``scantalk synth`` dataset it was decimated from; default: the one ``src``
+    names) and its ground truth are used instead; faces cut at neither resolution are left out. The
+    validation faces are already full resolution: model selection then also sees slit-free faces
+    as ``scantalk animate`` makes them (tried for the default model, not in its recipe: on its two
+    validation identities it chose later epochs that scored worse on the test split,
+    ``docs/experiments/sealed_validation_quality.json``). The audio files are ``src``'s (no copy)."""
     desc = json.loads((src / "dataset.json").read_text())
     if source is None and desc.get("source"):
         source = Path(desc["source"])
@@ -232,7 +234,7 @@ def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
     splits: dict[str, list[str]] = {"train": [], "val": [], "test": []}
     used: dict[str, set[str]] = {"train": set(), "val": set()}  # the sealed meshes each split uses
     skipped: set[str] = set()
-    for split in ("train", "val"):
+    for split in ("train", "val") if val else ("train",):
         for name in desc["splits"].get(split, []):
             seq = src / "sequences" / name
             meta = json.loads((seq / "meta.json").read_text())
@@ -272,6 +274,6 @@ def build_sealed(src: Path, dst: Path, source: Path | None = None) -> dict:
                "full_resolution_faces": sorted({e[0].removesuffix("-sealed") for e in faces.values() if e and e[4]}),
                "skipped_faces": sorted(skipped),
                "val_faces": sorted(used["val"] - used["train"]),  # full resolution, not a training face
-               "vertices": {m.stem: read_mesh(m).num_vertices for m in sorted((dst / "meshes").glob("*.ply"))}}
+               "vertices": {k: read_mesh(dst / "meshes" / f"{k}.ply").num_vertices for k in sorted(used["train"] | used["val"])}}
     atomic_write_text(dst / "dataset.json", json.dumps(summary, indent=1))
     return summary

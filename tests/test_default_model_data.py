@@ -91,7 +91,8 @@ def test_build_sealed_writes_a_readable_dataset_with_the_mapped_ground_truth(fac
          "vertices": str(full / "v0" / "vertices.npy"), "fps": 30.0, "split": "val"}))
     (src / "dataset.json").write_text(json.dumps({"format": "scantalk-generic", "version": 1, "name": "t",
                                                   "splits": {"train": names, "val": ["v0"], "test": []}}))
-    summary = data.build_sealed(src, tmp_path / "sealed")
+    assert data.build_sealed(src, tmp_path / "train_only")["splits"]["val"] == []
+    summary = data.build_sealed(src, tmp_path / "sealed", val=True)
     assert summary["splits"]["train"] == [f"{n}-sealed" for n in names] and summary["skipped_faces"] == []
     assert summary["splits"]["val"] == ["v0-sealed"] and summary["val_faces"] == ["head-sealed"]
     cut, sources = data.sealed_cut_face(face)
