@@ -211,10 +211,41 @@ def _reading(q: dict) -> str:
             + "and it learns from synthetic speech (" + ("espeak-ng voices and one neural voice" if tr.get("neural_voice_share")
                                                       else "espeak-ng voices") + ") and procedural motion only, while the real-speech "
             "scores use recorded voices.")
+    ceiling = _ceiling_sentence(q)
+    if ceiling:
+        parts.append(ceiling)
     sealed = _sealed_sentence(q)
     if sealed:
         parts.append(sealed)
     return " ".join(parts)
+
+
+def _ceiling_sentence(q: dict) -> str:
+    """Where the procedural LVE is lost (``scripts/lve_ceiling.py``): the phones alone against the decoder's reach."""
+    c = q.get("lve_ceiling")
+    if not c:
+        return ""
+    phones = {f: g["phones_neutral_style"] / g["static"] for f, g in c["phones_neutral_style"].items()}
+    dec = {f: g["decoder_best_latent"] / g["static"] for f, g in c["decoder_best_latent"].items()}
+    model = {f: g["model"] / g["static"] for f, g in c["decoder_best_latent"].items()}
+    return (f"Where the procedural LVE is lost (`scripts/lve_ceiling.py`): the rig driven by the true phones in a neutral "
+            f"speaking style, what the speech determines, reaches {_f(min(phones.values()))}-{_f(max(phones.values()))}x the "
+            f"static face's LVE on every test family, but this model's mesh encoder and decoder with the speech path replaced by the best "
+            f"per-frame latent (fitted to the ground truth, {c['decoder_window_frames'][1] - c['decoder_window_frames'][0]} "
+            f"speech frames of one test sequence per family) reaches only {_f(min(dec.values()))}-{_f(max(dec.values()))}x "
+            f"({', '.join(f'{f} {_f(v)}' for f, v in sorted(dec.items()))}; the model {_f(min(model.values()))}-"
+            f"{_f(max(model.values()))}x on the same frames)" + _ceiling_verdict(dec))
+
+
+def _ceiling_verdict(dec: dict[str, float]) -> str:
+    """What the decoder's reach means for the LVE target (the best baseline is at most the static face)."""
+    limit = THRESHOLDS["lve_vs_best_baseline"]
+    above = sorted(f for f, v in dec.items() if v > limit)
+    if not above:
+        return "."
+    return (f": on {', '.join(above)} even the best latent stays above the target's {_f(limit)}x, so there the mesh "
+            "encoder and decoder as trained, not the speech path, bound the LVE: better speech features or a better "
+            "temporal module alone cannot meet the target, the decoder has to learn to draw the rig's lip shapes.")
 
 
 def _sealed_sentence(q: dict) -> str:

@@ -291,7 +291,8 @@ def stage_evaluate(run: Path, per_family: int) -> None:
     parts.mkdir(exist_ok=True)
     for key, fn in (("real_speech", lambda: ev.real_speech(model, SHARED)),
                     ("procedural", lambda: ev.procedural(model, run / "data", per_family=per_family)),
-                    ("mouth_cut", lambda: ev.mouth_cut_effect(model, SHARED))):
+                    ("mouth_cut", lambda: ev.mouth_cut_effect(model, SHARED)),
+                    ("lve_ceiling", lambda: lve_ceiling(run))):
         f = parts / f"{key}.json"
         if not f.exists():
             f.write_text(json.dumps(fn(), default=float))
@@ -310,6 +311,13 @@ def stage_evaluate(run: Path, per_family: int) -> None:
     (ASSET / "quality.json").write_text(json.dumps(quality, indent=1, default=float) + "\n")
     training_curve_png(quality["training"], ASSET / "training_curve.png")
     print(f"wrote {ASSET / 'quality.json'} ({quality['evaluation_seconds']:.0f} s)")
+
+
+def lve_ceiling(run: Path) -> dict:
+    """The phones-only rig and the decoder's best-latent LVE (``scripts/lve_ceiling.py``) of the packaged model."""
+    import lve_ceiling
+
+    return lve_ceiling.measure(ASSET, run / "data", SHARED)
 
 
 def stage_card() -> None:

@@ -113,3 +113,21 @@ def test_the_sealed_face_sentence_follows_the_numbers_and_the_cuts():
     text = card._sealed_sentence(q)
     assert "25 % of the training sequences are on faces sealed and cut open again" in text
     assert "Every training face" not in text
+
+
+def test_the_lve_ceiling_sentence_follows_its_numbers():
+    card = _card_module()
+
+    def ceiling(best_latent: float) -> dict:
+        return {"lve_ceiling": {
+            "decoder_window_frames": [12, 36],
+            "phones_neutral_style": {"vocaset": {"static": 20.0, "phones_neutral_style": 1.0}},
+            "decoder_best_latent": {"vocaset": {"static": 20.0, "model": 18.0, "decoder_best_latent": best_latent},
+                                    "biwi6": {"static": 30.0, "model": 27.0, "decoder_best_latent": 9.0}}}}
+
+    bounded = card._ceiling_sentence(ceiling(16.0))
+    assert "0.05-0.05x" in bounded and "0.30-0.80x" in bounded and "the model 0.90-0.90x" in bounded
+    assert "on vocaset even the best latent stays above" in bounded and "biwi6 even" not in bounded
+    reachable = card._ceiling_sentence(ceiling(8.0))  # the decoder can reach the target: no verdict
+    assert "bound the LVE" not in reachable and reachable.endswith(".")
+    assert card._ceiling_sentence({}) == ""
