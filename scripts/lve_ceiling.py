@@ -14,7 +14,9 @@ On the procedural test split of the recipe's ``scantalk synth`` dataset (``runs/
   Its LVE bounds what ANY speech path could get out of this decoder on that face (one sequence per
   seen-topology family, 24 speech frames after the leading silence, to keep the CPU cost low).
 
-Both are shown beside the static face and the model on the same frames (LVE in mm^2).
+Both are shown beside the static face and the model on the same frames (LVE in mm^2). ``--overfit``
+instead fits the mesh encoder's and decoder's weights together with the latent to each sequence:
+whether the architecture can draw the motion at all.
 """
 
 from __future__ import annotations
@@ -83,8 +85,10 @@ def phones_neutral_style(data: Path, shared: Path) -> dict:
     return out
 
 
-def decoder_best_latent(model_dir: Path, data: Path, steps: int) -> dict:
-    """Per seen-topology family (its first test sequence): static, model and best-latent LVE on WINDOW."""
+def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weights: bool = False) -> dict:
+    """Per seen-topology family (its first test sequence): static, model and best-latent LVE on WINDOW.
+    ``train_weights`` also fits the mesh encoder's and decoder's weights to that one sequence (Adam,
+    lr 1e-3): whether this architecture can draw the motion at all, trained as hard as possible."""
     from scantalk.data.datasets import GenericDataset
     from scantalk.geometry.cache import get_operators
     from scantalk.geometry.regions import find_lip_and_upper_regions
@@ -121,9 +125,19 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int) -> dict:
         with torch.no_grad():
             pred0 = (tt[None] + model.decode(geom, z0, ops) - rest[None]).numpy()
         z = z0.clone().requires_grad_(True)
-        opt = torch.optim.Adam([z], lr=0.1)
+        groups = [{"params": [z], "lr": 0.1}]
+        if train_weights:
+            weights = [*model.encoder.parameters(), *model.decoder.parameters()]
+            for p in weights:
+                p.requires_grad_(True)
+            groups.append({"params": weights, "lr": 1e-3})
+        opt = torch.optim.Adam(groups)
         sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
         for _ in range(steps):
+            if train_weights:
+                geom = model.encoder(tt[None], ops)[0]
+                rest = model.rest_displacement(geom, ops)
+                rest = torch.zeros_like(tt) if rest is None else rest
             d = tt[None] + model.decode(geom, z, ops) - rest[None] - gt
             loss = (d ** 2).sum(-1).mean() + 5.0 * (d[:, lip] ** 2).sum(-1).mean()
             opt.zero_grad()
@@ -132,6 +146,10 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int) -> dict:
             sched.step()
         with torch.no_grad():
             best = (tt[None] + model.decode(geom, z, ops) - rest[None]).numpy()
+        if train_weights:  # the next family starts from the shipped weights again
+            model = load_model(model_dir).eval()
+            for p in model.parameters():
+                p.requires_grad_(False)
         t = len(gt_np)
         out[fam] = {"sequence": n, "frames": t,
                     "static": _lve(np.repeat(seq.template[None], t, 0), gt_np, seq.template, r.lip_idx, r.upper_idx),
@@ -157,8 +175,24 @@ def main() -> int:
     ap.add_argument("--data", type=Path, default=ROOT / "runs" / "default" / "data")
     ap.add_argument("--shared", type=Path, default=ROOT.parent / "shared")
     ap.add_argument("--steps", type=int, default=STEPS, help="optimiser steps of the free latent")
+    ap.add_argument("--overfit", action="store_true",
+                    help="instead: fit the mesh encoder's and decoder's weights too, to each one sequence (capacity check)")
     ap.add_argument("--json", type=Path, required=True)
+    ap.add_argument("--note", default="", help="with --overfit: what the run is, stored with the numbers")
     args = ap.parse_args()
+    if args.overfit:
+        fitted = decoder_best_latent(args.model, args.data, args.steps, train_weights=True)
+        args.json.write_text(json.dumps({"note": args.note, "model": str(args.model.relative_to(ROOT)) if
+                                         args.model.is_relative_to(ROOT) else str(args.model),
+                                         "lve_unit": "mm^2", "decoder_steps": args.steps,
+                                         "decoder_window_frames": [WINDOW.start, WINDOW.stop],
+                                         "encoder_decoder_fitted": fitted}, indent=1) + "\n")
+        print("| family (24 speech frames) | static | model | encoder + decoder + latent fitted | / static |")
+        print("|---|---:|---:|---:|---:|")
+        for fam, g in fitted.items():
+            print(f"| {fam} | {g['static']:.2f} | {g['model']:.2f} | {g['decoder_best_latent']:.2f} | "
+                  f"{g['decoder_best_latent'] / g['static']:.2f} |")
+        return 0
     result = measure(args.model, args.data, args.shared, args.steps)
     phones, decoder = result["phones_neutral_style"], result["decoder_best_latent"]
     args.json.write_text(json.dumps(result, indent=1) + "\n")
