@@ -12,7 +12,6 @@ import sys
 import tempfile
 from pathlib import Path
 
-import numpy as np
 
 TEXT = "Put the big map back on the table, please."
 
