@@ -167,6 +167,32 @@ def test_lr_schedule_is_followed_and_a_resume_takes_the_config_s_rates(tiny, tmp
     assert lrs[4] == pytest.approx(3e-3) and lrs[5] == pytest.approx(3e-3) and lrs[6] == pytest.approx(1e-4)
 
 
+def test_lr_scale_trains_the_named_modules_at_a_multiple_of_the_schedule(tiny, tmp_path: Path) -> None:
+    from scantalk.train.config import OptimConfig
+
+    with pytest.raises(ConfigError, match="lr_scale"):
+        OptimConfig(lr_scale={"decoder": 0.0})
+    root, info = tiny
+    seen: list[dict[str, float]] = []
+
+    def record(trainer: Trainer, step: int) -> None:
+        groups = trainer.optimizer.param_groups
+        names = {id(p): n.split(".")[0] for n, p in trainer.model.named_parameters()}
+        seen.append({names[id(g["params"][0])] if g["lr_scale"] != 1.0 else "rest": g["lr"] for g in groups})
+        scaled = [g["params"] for g in groups if g["lr_scale"] != 1.0]
+        assert len(scaled) == 1 and {id(p) for p in scaled[0]} == {id(p) for p in trainer.model.decoder.parameters()}
+        assert sum(len(g["params"]) for g in groups) == len(trainer.trainable)
+
+    data = tiny_train_config(root, info, epochs=1, val_every=0, max_steps=4)
+    data["optim"] = {"lr": 1e-3, "lr_steps": [[2, 1e-4]], "lr_scale": {"decoder": 5.0}}
+    train(config_from_dict(data), tmp_path / "run", step_callback=record)
+    assert [s["rest"] for s in seen] == pytest.approx([1e-3, 1e-3, 1e-4, 1e-4])
+    assert [s["decoder"] for s in seen] == pytest.approx([5e-3, 5e-3, 5e-4, 5e-4])
+    data["optim"]["lr_scale"] = {"mesh_decoder": 2.0}
+    with pytest.raises(ConfigError, match="not modules of the model"):
+        train(config_from_dict(data), tmp_path / "bad")
+
+
 def test_frozen_encoder_trains_the_rest_and_saves_a_full_model(tiny, tmp_path: Path) -> None:
     from scantalk.nn.checkpoint import load_model
 

@@ -170,6 +170,9 @@ class OptimConfig:
         lr_steps: a piecewise-constant schedule, ``[[step, lr], ...]`` with increasing steps:
             from optimiser step ``step`` on the learning rate is ``lr`` (before the first
             entry it is ``lr``). Applied at every step, so a resumed run follows the config.
+        lr_scale: learning-rate multipliers by the model's top-level module (``encoder``,
+            ``decoder``, ``audio_embedding``, ``lstm``, ...), e.g. ``{ decoder = 5.0 }``: those
+            parameters train at ``lr x scale`` throughout the schedule, the others at ``lr``.
     """
 
     lr: float = 1e-4
@@ -179,6 +182,7 @@ class OptimConfig:
     accumulate: int = 1
     frame_chunk: int = 0
     lr_steps: tuple[tuple[int, float], ...] = ()
+    lr_scale: dict[str, float] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if not (self.lr > 0 and math.isfinite(self.lr)):
@@ -188,6 +192,9 @@ class OptimConfig:
             raise ConfigError(f"optim.lr_steps must have increasing steps >= 0, got {list(self.lr_steps)}")
         if not all(lr > 0 and math.isfinite(lr) for _, lr in self.lr_steps):
             raise ConfigError(f"optim.lr_steps learning rates must be > 0, got {list(self.lr_steps)}")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 and math.isfinite(v)
+                   for v in self.lr_scale.values()):
+            raise ConfigError(f"optim.lr_scale multipliers must be numbers > 0, got {self.lr_scale}")
         if len(self.betas) != 2 or not all(0.0 <= b < 1.0 for b in self.betas):
             raise ConfigError(f"optim.betas must be two numbers in [0, 1), got {self.betas}")
         if self.weight_decay < 0:

@@ -13,7 +13,23 @@ from torch.utils.checkpoint import checkpoint
 from scantalk.errors import ConfigError
 from scantalk.train.distributed import DistInfo
 
-__all__ = ["StepModule", "select_device", "seed_everything", "step_seed"]
+__all__ = ["StepModule", "param_groups", "select_device", "seed_everything", "step_seed"]
+
+
+def param_groups(model: torch.nn.Module, scale: dict[str, float]) -> list[dict]:
+    """The optimiser's parameter groups: the trainable parameters of the modules named in ``scale``
+    (``optim.lr_scale``) in a group each with its ``lr_scale``, the rest in the first group (scale 1);
+    a single group when ``scale`` is empty, as before the option existed (so old runs resume)."""
+    children = dict(model.named_children())
+    unknown = sorted(set(scale) - set(children))
+    if unknown:
+        raise ConfigError(f"optim.lr_scale: {unknown} are not modules of the model; it has {sorted(children)}")
+    scaled = {id(p): name for name in scale for p in children[name].parameters()}
+    groups = [{"params": [p for p in model.parameters() if p.requires_grad and id(p) not in scaled], "lr_scale": 1.0}]
+    for name in scale:
+        groups.append({"params": [p for p in children[name].parameters() if p.requires_grad],
+                       "lr_scale": float(scale[name])})
+    return [g for g in groups if g["params"]]
 
 
 def select_device(name: str, info: DistInfo | None = None) -> torch.device:

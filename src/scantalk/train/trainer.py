@@ -2,25 +2,21 @@
 
 What one run does (``scantalk train CONFIG``, or :func:`train` from Python):
 
-1. Reads the datasets of the config into train / val splits (one :class:`Sequence` per step,
-   as the paper); a DataLoader with ``data.num_workers`` worker processes reads them
-   (``collate = identity``). Each DDP rank gets a disjoint shard of every epoch.
+1. Reads the datasets of the config into train / val splits (one :class:`Sequence` per step, as the paper)
+   with ``data.num_workers`` DataLoader workers; each DDP rank gets a disjoint shard of every epoch.
 2. Computes the surface operators ONCE per neutral mesh through the on-disk operator cache
    (key: the neutral's vertices and faces) and keeps them in memory for the whole run.
-3. Trains with Adam (lr 1e-4 by default, ``optim.lr_steps``), the losses of :mod:`scantalk.train.losses`, clipping
-   AFTER ``backward``, optional gradient accumulation and frame chunking (activation checkpointing).
+3. Trains with Adam (lr 1e-4 by default, ``optim.lr_steps``, ``optim.lr_scale`` per module), the losses of
+   :mod:`scantalk.train.losses`, clipping AFTER ``backward``, gradient accumulation, frame chunking.
 4. Validates every ``train.val_every`` epochs: loss, and LVE / MVE / FDD through
    ``scantalk.evaluate.metrics.compute_metrics`` when the lip / upper-face masks are known.
 5. Writes, on rank 0 only, atomically (temp folder + rename):
 
-   * ``OUT/checkpoints/last/``: ``config.json`` + ``model.safetensors`` (our model format,
-     loadable with ``scantalk.nn.checkpoint.load_model``) + ``trainer_state.safetensors``
-     (optimiser tensors, torch RNG states) + ``trainer_state.json`` (epoch, position in the
-     epoch, step, best metric, numpy/python RNG states, history) -- every epoch and every
-     ``train.save_every_steps`` optimiser steps;
-   * ``OUT/checkpoints/best/``: the model with the best validation metric;
-   * ``OUT/log.csv`` (long format: one row per logged number), ``OUT/train_config.json``,
-     ``OUT/summary.json`` and TensorBoard event files when TensorBoard is installed.
+   * ``OUT/checkpoints/last/`` every epoch and every ``train.save_every_steps`` steps: ``config.json`` +
+     ``model.safetensors`` (``scantalk.nn.checkpoint.load_model`` loads it) + ``trainer_state.safetensors``
+     (optimiser tensors, torch RNG states) + ``trainer_state.json`` (epoch, position, step, best metric,
+     numpy/python RNG states, history); ``OUT/checkpoints/best/``: the best validated model;
+   * ``OUT/log.csv`` (one row per logged number), ``OUT/train_config.json``, ``OUT/summary.json``, TensorBoard.
 
 ``--resume`` continues from ``OUT/checkpoints/last`` after a crash or a kill: the model,
 optimiser, RNG states and the position inside the epoch are restored, so nothing is lost
@@ -90,7 +86,13 @@ from scantalk.train.state import (
     val_split_sha256,
     write_checkpoint,
 )
-from scantalk.train.step import StepModule, seed_everything, select_device, step_seed
+from scantalk.train.step import (
+    StepModule,
+    param_groups,
+    seed_everything,
+    select_device,
+    step_seed,
+)
 from scantalk.train.widen import check_init_architecture
 
 __all__ = ["SplitData", "StepModule", "TrainResult", "Trainer", "seed_everything", "select_device", "state_dict_sha256", "train"]
@@ -374,7 +376,7 @@ class Trainer:
         clip = self.cfg.optim.grad_clip
         gnorm = float(torch.nn.utils.clip_grad_norm_(self.trainable, clip if clip > 0 else float("inf")))
         for group in self.optimizer.param_groups:  # the config's schedule, also after a resume
-            group["lr"] = self.cfg.optim.lr_at(self.step)
+            group["lr"] = self.cfg.optim.lr_at(self.step) * group.get("lr_scale", 1.0)
         if math.isfinite(gnorm):
             self.optimizer.step()
         else:
@@ -493,7 +495,8 @@ class Trainer:
         if not self.trainable:
             raise ConfigError("the model has no trainable parameter")
         self.optimizer = torch.optim.Adam(
-            self.trainable, lr=cfg.optim.lr, betas=tuple(cfg.optim.betas), weight_decay=cfg.optim.weight_decay
+            param_groups(self.model, cfg.optim.lr_scale), lr=cfg.optim.lr, betas=tuple(cfg.optim.betas),
+            weight_decay=cfg.optim.weight_decay
         )
         resumed = False
         if self.resume:
