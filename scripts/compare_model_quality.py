@@ -31,6 +31,9 @@ def summarise(quality: dict) -> dict:
     ts = targets(quality)
     return {"targets": [{k: t[k] for k in ("name", "value", "met")} for t in ts],
             "targets_met": sum(t["met"] for t in ts), "families": fams,
+            # the mesh decoder's reach (scripts/lve_ceiling.py): best-latent LVE / static, per family
+            "decoder_best_latent_vs_static": {f: g["decoder_best_latent"] / g["static"] for f, g in
+                                              quality.get("lve_ceiling", {}).get("decoder_best_latent", {}).items()},
             "training_steps": quality.get("training", {}).get("steps"),
             "selected_step": quality.get("training", {}).get("best_step")}
 
