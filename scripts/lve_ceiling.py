@@ -46,6 +46,16 @@ def _lve(pred: np.ndarray, gt: np.ndarray, template: np.ndarray, lip: np.ndarray
     return float(m["lve"]) * 1e6
 
 
+def _model_name(model_dir: Path) -> str:
+    return str(model_dir.relative_to(ROOT)) if model_dir.is_relative_to(ROOT) else str(model_dir)
+
+
+def _rest(model, geom: torch.Tensor, ops, template: torch.Tensor) -> torch.Tensor:  # noqa: ANN001
+    """(V, 3) what inference subtracts from every frame (zeros without a rest latent)."""
+    rest = model.rest_displacement(geom, ops)
+    return torch.zeros_like(template) if rest is None else rest
+
+
 def phones_neutral_style(data: Path, shared: Path) -> dict:
     """Per family: LVE of the static face and of the rig driven by the true phones in the neutral style."""
     from scantalk.data.datasets import GenericDataset
@@ -99,6 +109,7 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weight
     for p in model.parameters():
         p.requires_grad_(False)
     mc = model.config
+    shipped = {k: v.detach().clone() for k, v in model.state_dict().items()} if train_weights else {}
     meta = json.loads((data / "dataset.json").read_text())
     ds = GenericDataset(data)
     index = {n: i for i, n in enumerate(ds.names)}
@@ -118,8 +129,7 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weight
         with torch.no_grad():
             geom = model.encoder(tt[None], ops)[0]
             z0 = model.encode_audio(torch.tensor(seq.audio, dtype=torch.float32)[None], len(seq.vertices))[0][WINDOW]
-            rest = model.rest_displacement(geom, ops)
-        rest = torch.zeros_like(tt) if rest is None else rest
+            rest = _rest(model, geom, ops, tt)
         r = find_lip_and_upper_regions(tpl, seq.faces)
         lip = torch.as_tensor(r.lip_idx)
         with torch.no_grad():
@@ -136,8 +146,7 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weight
         for _ in range(steps):
             if train_weights:
                 geom = model.encoder(tt[None], ops)[0]
-                rest = model.rest_displacement(geom, ops)
-                rest = torch.zeros_like(tt) if rest is None else rest
+                rest = _rest(model, geom, ops, tt)
             d = tt[None] + model.decode(geom, z, ops) - rest[None] - gt
             loss = (d ** 2).sum(-1).mean() + 5.0 * (d[:, lip] ** 2).sum(-1).mean()
             opt.zero_grad()
@@ -147,8 +156,8 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weight
         with torch.no_grad():
             best = (tt[None] + model.decode(geom, z, ops) - rest[None]).numpy()
         if train_weights:  # the next family starts from the shipped weights again
-            model = load_model(model_dir).eval()
-            for p in model.parameters():
+            model.load_state_dict(shipped)
+            for p in weights:
                 p.requires_grad_(False)
         t = len(gt_np)
         out[fam] = {"sequence": n, "frames": t,
@@ -162,7 +171,7 @@ def decoder_best_latent(model_dir: Path, data: Path, steps: int, *, train_weight
 
 def measure(model_dir: Path, data: Path, shared: Path, steps: int = STEPS) -> dict:
     """Both measurements, as ``quality.json["lve_ceiling"]`` and ``--json`` hold them (LVE in mm^2)."""
-    return {"model": str(model_dir.relative_to(ROOT)) if model_dir.is_relative_to(ROOT) else str(model_dir),
+    return {"model": _model_name(model_dir),
             "data": "the procedural test split of runs/default/data (scripts/train_default_model.py --stage synth)",
             "lve_unit": "mm^2", "decoder_window_frames": [WINDOW.start, WINDOW.stop], "decoder_steps": steps,
             "phones_neutral_style": phones_neutral_style(data, shared),
@@ -182,30 +191,29 @@ def main() -> int:
     args = ap.parse_args()
     if args.overfit:
         fitted = decoder_best_latent(args.model, args.data, args.steps, train_weights=True)
-        args.json.write_text(json.dumps({"note": args.note, "model": str(args.model.relative_to(ROOT)) if
-                                         args.model.is_relative_to(ROOT) else str(args.model),
-                                         "lve_unit": "mm^2", "decoder_steps": args.steps,
+        args.json.write_text(json.dumps({"note": args.note, "model": _model_name(args.model), "lve_unit": "mm^2",
+                                         "decoder_steps": args.steps,
                                          "decoder_window_frames": [WINDOW.start, WINDOW.stop],
                                          "encoder_decoder_fitted": fitted}, indent=1) + "\n")
-        print("| family (24 speech frames) | static | model | encoder + decoder + latent fitted | / static |")
-        print("|---|---:|---:|---:|---:|")
-        for fam, g in fitted.items():
-            print(f"| {fam} | {g['static']:.2f} | {g['model']:.2f} | {g['decoder_best_latent']:.2f} | "
-                  f"{g['decoder_best_latent'] / g['static']:.2f} |")
+        _print_decoder_table(fitted, "encoder + decoder + latent fitted")
         return 0
     result = measure(args.model, args.data, args.shared, args.steps)
-    phones, decoder = result["phones_neutral_style"], result["decoder_best_latent"]
     args.json.write_text(json.dumps(result, indent=1) + "\n")
     print("| family | static | phones, neutral style | ratio |")
     print("|---|---:|---:|---:|")
-    for fam, g in sorted(phones.items()):
+    for fam, g in sorted(result["phones_neutral_style"].items()):
         print(f"| {fam} | {g['static']:.2f} | {g['phones_neutral_style']:.2f} | {g['phones_neutral_style'] / g['static']:.2f} |")
-    print("\n| family (24 speech frames) | static | model | decoder, best latent | best latent / static |")
+    print()
+    _print_decoder_table(result["decoder_best_latent"], "decoder, best latent")
+    return 0
+
+
+def _print_decoder_table(rows: dict, what: str) -> None:
+    print(f"| family ({WINDOW.stop - WINDOW.start} speech frames) | static | model | {what} | / static |")
     print("|---|---:|---:|---:|---:|")
-    for fam, g in decoder.items():
+    for fam, g in rows.items():
         print(f"| {fam} | {g['static']:.2f} | {g['model']:.2f} | {g['decoder_best_latent']:.2f} | "
               f"{g['decoder_best_latent'] / g['static']:.2f} |")
-    return 0
 
 
 if __name__ == "__main__":

@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import torch
 
 from scantalk.data import tts as speech
+from tests.support.datasets import small_procedural_synth
+from tests.support.models import moving_mel_model
 from tests.support.scripts import load_script
 
 pytestmark = pytest.mark.skipif(not speech.espeak_available(), reason="needs espeak-ng")
@@ -14,20 +15,10 @@ pytestmark = pytest.mark.skipif(not speech.espeak_available(), reason="needs esp
 
 @pytest.fixture(scope="module")
 def setup(tmp_path_factory):
-    from scantalk.data.synthetic.generate import SynthConfig, write_dataset
-    from scantalk.nn.audio import AudioEncoderConfig
     from scantalk.nn.checkpoint import save_checkpoint
-    from scantalk.nn.scantalk import ScanTalk, ScanTalkConfig
 
-    root = tmp_path_factory.mktemp("synth")
-    write_dataset(SynthConfig(out=root, sequences=8, seed=0, identities=("procedural",), procedural_count=4,
-                              procedural_resolution=(1200, 1600), unseen_topologies=False, progress=False))
-    torch.manual_seed(0)
-    model = ScanTalk(ScanTalkConfig(latent=8, width=8, n_block=1, mlp_hidden=(8,), k_eig=16, temporal_layers=1,
-                                    audio=AudioEncoderConfig(kind="mel", mel_dim=16)))
-    with torch.no_grad():  # a decoder whose latent moves the face
-        model.decoder.last_lin.weight.normal_(0, 2e-2)
-    model_dir = save_checkpoint(model, tmp_path_factory.mktemp("model") / "m")
+    root = small_procedural_synth(tmp_path_factory.mktemp("synth"))
+    model_dir = save_checkpoint(moving_mel_model(), tmp_path_factory.mktemp("model") / "m")
     return load_script("scripts/lve_ceiling.py"), root, model_dir
 
 

@@ -196,6 +196,16 @@ def _envelope(rng: np.random.Generator, seconds: float) -> tuple[np.ndarray, np.
     return audio.astype(np.float32), frame_env
 
 
+def small_procedural_synth(root: Path) -> Path:
+    """``scantalk synth`` at ``root``: 8 espeak-ng sequences on 4 procedural heads (1.2-1.6k vertices),
+    seen topologies only (needs espeak-ng)."""
+    from scantalk.data.synthetic.generate import SynthConfig, write_dataset
+
+    write_dataset(SynthConfig(out=root, sequences=8, seed=0, identities=("procedural",), procedural_count=4,
+                              procedural_resolution=(1200, 1600), unseen_topologies=False, progress=False))
+    return root
+
+
 def make_generic_dataset(
     root: Path,
     *,

@@ -63,6 +63,18 @@ def randomize_last_layer(model, scale: float = 1e-2, seed: int = 0) -> None:
             t.copy_(torch.exp(torch.empty(t.shape).uniform_(np.log(1e-4), np.log(1e-2), generator=g)))
 
 
+def moving_mel_model():
+    """A tiny random ScanTalk on mel features (seed 0) whose decoder moves the face (last layer ~N(0, 0.02))."""
+    from scantalk.nn.scantalk import ScanTalk
+
+    torch.manual_seed(0)
+    model = ScanTalk(ScanTalkConfig(latent=8, width=8, n_block=1, mlp_hidden=(8,), k_eig=16, temporal_layers=1,
+                                    audio=AudioEncoderConfig(kind="mel", mel_dim=16)))
+    with torch.no_grad():
+        model.decoder.last_lin.weight.normal_(0, 2e-2)
+    return model
+
+
 def reference_num_frames(num_samples: int, fps: float) -> int:
     """The published ScanTalk ``predict`` frame count, int(n50 / 50 * fps), to reproduce its golden vectors.
 

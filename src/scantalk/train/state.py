@@ -29,6 +29,7 @@ from scantalk.errors import CheckpointError
 from scantalk.nn.checkpoint import save_checkpoint
 from scantalk.train.config import config_to_dict
 from scantalk.train.data import SplitData, item_name
+from scantalk.train.distributed import barrier
 from scantalk.train.runlog import RunLog
 
 if TYPE_CHECKING:  # the trainer imports this module
@@ -214,19 +215,24 @@ def reselect_best(trainer: Trainer, val: SplitData, feature_cache: Any = None) -
     """Re-choose ``best`` after resuming on another validation split than the one it was chosen on
     (a dataset added, sequences changed): the resumed weights and the best checkpoint's are scored on
     this split, their rows logged at their own steps, and the better one is ``best`` with its value
-    on this split as the record, so later epochs compare like with like (rank 0 only)."""
-    if not trainer.info.is_main:
-        return
+    on this split as the record, so later epochs compare like with like (rank 0 scores; all ranks
+    synchronise)."""
+    if trainer.info.is_main:
+        _reselect_best(trainer, val, feature_cache)
+    barrier(trainer.info)
+
+
+def _reselect_best(trainer: Trainer, val: SplitData, feature_cache: Any) -> None:
     resumed = trainer.validate(val, feature_cache)
     trainer.log.write(trainer._rows("val", resumed))
     current = selection_value(trainer, resumed)
     best_path = existing_checkpoint(trainer.ckpt_dir / "best")
-    best = None
-    if best_path is not None:
-        meta = json.loads((best_path / "trainer_state.json").read_text(encoding="utf-8"))
-    if best_path is not None and int(meta.get("step", -1)) == trainer.step:
+    meta = json.loads((best_path / "trainer_state.json").read_text(encoding="utf-8")) if best_path else {}
+    if best_path is None:
+        best = None
+    elif int(meta.get("step", -1)) == trainer.step:
         best = current  # the resumed weights are the best checkpoint's
-    elif best_path is not None:
+    else:
         own = {k: v.detach().clone() for k, v in trainer.model.state_dict().items()}
         trainer.model.load_state_dict(load_file(str(best_path / "model.safetensors")), strict=True)
         scored = trainer.validate(val, feature_cache)
