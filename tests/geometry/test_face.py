@@ -331,3 +331,29 @@ def test_a_mouth_opening_counts_only_with_the_mesh_nose_above_it():
     # ... the mesh's own nose tells them apart
     assert has_mouth_below_nose(v, f, loops, np.zeros(3), 1.0, upright)
     assert not has_mouth_below_nose(v, f, loops, np.zeros(3), 1.0, about_mouth)
+
+
+def test_hypotheses_with_one_rotation_but_far_apart_are_both_refined():
+    # a fit slid down the face by a nose's height can have about the right rotation and the lower
+    # coarse cost: it must not hide the right fit from the refinement
+    from scantalk.geometry.face.pose import _distinct, _turn
+
+    r = _turn("x", 5.0)
+    right = (0.006, 1.0, r, np.zeros(3), "right")
+    slid = (0.005, 1.0, _turn("x", 12.0), np.array([0.0, -0.045, 0.0]), "slid")
+    near = (0.0055, 1.0, _turn("x", 9.0), np.array([0.0, -0.041, 0.0]), "near")
+    turned = (0.007, 1.0, _turn("z", 180.0) @ r, np.zeros(3), "turned")
+    kept = [h[4] for h in _distinct(sorted([right, slid, near, turned], key=lambda h: h[0]), 5)]
+    assert kept == ["slid", "right", "turned"]  # "near" is 4 mm and 3 degrees from "slid": a duplicate
+
+
+def test_the_raw_scan_turned_at_random_is_not_fitted_upside_down(shared_file):
+    # the pose benchmark's seed-1 case 4 of the raw 47k-vertex scan: the right pose was hidden by a fit
+    # slid down the face with about its rotation, and an upside-down fit won (177 degrees off)
+    from scantalk.geometry.repair import repair_mesh
+
+    mesh = repair_mesh(read_mesh(shared_file("data/meshes/scans/head_scan_47k.obj"))).mesh
+    r = Rotation.random(random_state=1640035631).as_matrix()
+    user = mesh.vertices @ r.T + np.array([0.1336, 0.4849, -0.2532])
+    res = estimate_alignment(user, mesh.faces)
+    assert rotation_angle_deg(res.alignment.rotation, r.T) < 10.0

@@ -18,7 +18,8 @@ of the surface normalised to unit RMS radius (so nothing depends on the units):
    degrees of that turn, both ways up, so a wrong profile match cannot hide the right pose (full
    Multiface heads: the profile's best matches all lay on other planes or turns);
 4. **registration**: the best distinct profile matches and swept turns (plus the pose the mesh already has, when
-   it is head-sized in m, cm or mm) are refined by trimmed point-to-plane ICP with scale of the
+   it is head-sized in m, cm or mm; distinct: 30 degrees apart in rotation or 2 cm in position, so a
+   match slid down the face with about the right rotation cannot hide the right one) are refined by trimmed point-to-plane ICP with scale of the
    reference face (:mod:`.reference`, our procedural head) onto the surface, residuals measured
    in the reference's metres;
 5. **choice** by the fit's cost and the cues of an upright face (:mod:`.pose_cues`: a mouth below
@@ -61,6 +62,7 @@ _PROFILE_TRUNC_M = 0.006
 #: The inlier share ramps from 0 to 1 between these, the margin up to this
 _CONF_INLIERS = (0.55, 0.85)
 _CONF_MARGIN_M = 0.00125
+_DISTINCT_SHIFT_M = 0.02  # hypotheses this far apart in position are distinct whatever their rotations
 _SWEEP_STEPS = 12  # turns about the mirror plane's normal tried on the best hypothesis (see _sweep)
 
 
@@ -517,11 +519,16 @@ def _coarse(x: np.ndarray, tree: cKDTree, s: float, r: np.ndarray, t: np.ndarray
     return (_score(x, tree, s, r, t, every=3 if quick else 1)[0], s, r, t, method)
 
 
-def _distinct(hyps: list[tuple], count: int, min_deg: float = 30.0) -> list[tuple]:
-    """The first ``count`` of the sorted hypotheses whose rotations are ``min_deg`` apart."""
+def _distinct(hyps: list[tuple], count: int, min_deg: float = 30.0, min_shift_m: float = _DISTINCT_SHIFT_M
+               ) -> list[tuple]:
+    """The first ``count`` of the sorted hypotheses that differ from every one kept before by ``min_deg``
+    in rotation or by ``min_shift_m`` in where they put the sample's centroid (reference metres): a fit
+    slid down the face by a nose's height (the nose on the upper lip) can have nearly the right rotation
+    and a lower coarse cost than the right fit, and must not hide it."""
     out: list[tuple] = []
     for h in hyps:
-        if all(rotation_angle_deg(h[2], q[2]) > min_deg for q in out):
+        if all(rotation_angle_deg(h[2], q[2]) > min_deg or float(np.linalg.norm(h[3] - q[3])) > min_shift_m
+               for q in out):
             out.append(h)
         if len(out) == count:
             break
