@@ -62,6 +62,8 @@ _PROFILE_TRUNC_M = 0.006
 #: The inlier share ramps from 0 to 1 between these, the margin up to this
 _CONF_INLIERS = (0.55, 0.85)
 _CONF_MARGIN_M = 0.00125
+_REFINED = 5  # distinct coarse hypotheses refined by the full ICP (besides the sweep's)
+_REFINE_ITERS, _REFINE_POINTS = 10, 400  # ICP steps and reference points of that refinement
 _DISTINCT_SHIFT_M = 0.02  # hypotheses this far apart in position are distinct whatever their rotations
 _SWEEP_STEPS = 12  # turns about the mirror plane's normal tried on the best hypothesis (see _sweep)
 
@@ -460,11 +462,11 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
             coarse.append(_coarse(x, tree, s, flip @ r, flip @ (t - nose) + nose, f"{method}+{name}"))
     coarse.sort(key=lambda q: q[0])
     # the sweep's best distinct turns join the refined set; they do not displace the others
-    chosen = _distinct(coarse, 5)
+    chosen = _distinct(coarse, _REFINED)
     chosen += [h for h in _distinct(swept, 3) if all(rotation_angle_deg(h[2], q[2]) > 10.0 for q in chosen)]
     fits = []
     for _, s, r, t, method in chosen:
-        s, r, t = _icp(x, tree, s, r, t, iters=10, sub=400)
+        s, r, t = _icp(x, tree, s, r, t, iters=_REFINE_ITERS, sub=_REFINE_POINTS)
         cost, inl, rms = _score(x, tree, s, r, t)
         fits.append((cost, s, r, t, inl, rms, method))
     if not fits:
@@ -478,7 +480,8 @@ def estimate_pose(vertices: np.ndarray, faces: np.ndarray | None = None, *, seed
     for name, flip in _VARIANTS[:3]:
         r_v = flip @ best[2]
         if all(rotation_angle_deg(r_v, q[2]) > 12.0 for q in fits):
-            s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose, iters=10, sub=400)
+            s_v, r_v, t_v = _icp(x, tree, best[1], r_v, flip @ (best[3] - nose) + nose,
+                                 iters=_REFINE_ITERS, sub=_REFINE_POINTS)
             cost_v, inl_v, rms_v = _score(x, tree, s_v, r_v, t_v)
             fits.append((cost_v, s_v, r_v, t_v, inl_v, rms_v, best[6] + f"+{name}"))
     best, margin, prominence, upright_gap = best_by_cues(fits, x, v, f, loops, c0, r0, lips=True, no_rival_m=_TRUNC_M)
