@@ -5,8 +5,8 @@
 
 Every registered face of ``../shared`` in the VOCA frame (FLAME_sample, the 12 VOCAset, 14 BIWI_6
 and 11 Multiface subjects: their file frame is the benchmark's rotation truth) is fitted as stored,
-upright, so the error is the fit's bias alone (under random rotations the fit is equivariant to
-within a few tenths of a degree). Per mesh, the rotation error and its x / y / z Euler parts in
+upright, so the error is the fit's bias alone (under random rotations the fit lands within about a degree
+of it on most poses, with an occasional other minimum). Per mesh, the rotation error and its x / y / z Euler parts in
 degrees (x = pitch, the nod) of:
 
 * ``fit``: :func:`scantalk.geometry.face.pose.estimate_pose` as shipped (our procedural reference);
