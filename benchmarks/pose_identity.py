@@ -41,32 +41,28 @@ LANDMARKS = align.SHARED / "data" / "masks" / "flame" / "landmarks68.txt"
 
 
 def _angles(r: np.ndarray) -> dict[str, float]:
-    e = Rotation.from_matrix(r).as_euler("xyz", degrees=True)
-    total = float(np.degrees(Rotation.from_matrix(r).magnitude()))
-    return {"total": round(total, 2), "pitch": round(float(e[0]), 2), "yaw": round(float(e[1]), 2),
-            "roll": round(float(e[2]), 2)}
+    rot = Rotation.from_matrix(r)
+    e = rot.as_euler("xyz", degrees=True)
+    return {"total": round(float(np.degrees(rot.magnitude())), 2), "pitch": round(float(e[0]), 2),
+            "yaw": round(float(e[1]), 2), "roll": round(float(e[2]), 2)}
 
 
-def _procrustes(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Rotation R minimising |R (a - mean a) - (b - mean b)| (rows are points)."""
-    u, _, vt = np.linalg.svd((b - b.mean(0)).T @ (a - a.mean(0)))
-    d = np.sign(np.linalg.det(u @ vt))
-    return u @ np.diag([1.0, 1.0, d]) @ vt
+def _rigid(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The rotation that best maps the centred points ``a`` onto ``b`` (rows are corresponding points),
+    as ``benchmarks/align.py``'s file-frame check fits it."""
+    rot, _ = Rotation.align_vectors(b - b.mean(axis=0), a - a.mean(axis=0))
+    return rot.as_matrix()
 
 
 def _flame_core(flame_v: np.ndarray, flame_f: np.ndarray):
     """FLAME_sample's central face sampled like our reference's core (|x| < 6 cm, chin to forehead,
     front-facing), nose tip moved onto our reference's."""
-    from scantalk.geometry.face.reference import reference_face
+    from scantalk.geometry.face.reference import core_triangles, reference_face
     from scantalk.geometry.face.surface import sample_surface
 
     ref = reference_face()
     v = flame_v - flame_v[np.argmax(flame_v[:, 2])] + ref.nose_tip
-    c = v[flame_f].mean(axis=1)
-    n = np.cross(v[flame_f[:, 1]] - v[flame_f[:, 0]], v[flame_f[:, 2]] - v[flame_f[:, 0]])
-    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
-    core = (np.abs(c[:, 0]) < 0.06) & (c[:, 1] > -0.11) & (c[:, 1] < 0.075) & (n[:, 2] > -0.2)
-    pts, nrm = sample_surface(v, flame_f[core], len(ref.core_points), seed=0)
+    pts, nrm = sample_surface(v, flame_f[core_triangles(v, flame_f)], len(ref.core_points), seed=0)
     return replace(ref, core_points=pts, core_normals=nrm)
 
 
@@ -83,9 +79,9 @@ def measure() -> dict:
         row = {"name": c["name"], "family": _family(c["name"]),
                "fit": _angles(pose_mod.estimate_pose(m.vertices, m.faces).rotation)}
         if m.num_vertices == flame.num_vertices:
-            row["landmarks68"] = _angles(_procrustes(m.vertices[lm], flame.vertices[lm]))
-            row["landmarks51"] = _angles(_procrustes(m.vertices[lm[17:]], flame.vertices[lm[17:]]))
-            row["all_vertices"] = _angles(_procrustes(m.vertices, flame.vertices))
+            row["landmarks68"] = _angles(_rigid(m.vertices[lm], flame.vertices[lm]))
+            row["landmarks51"] = _angles(_rigid(m.vertices[lm[17:]], flame.vertices[lm[17:]]))
+            row["all_vertices"] = _angles(_rigid(m.vertices, flame.vertices))
         rows.append(row)
     # the same fit against FLAME_sample's face: swap the reference the fit reads, then restore it
     saved = pose_mod.reference_face

@@ -278,15 +278,13 @@ def reference_face_arrays(resolution: int = 12000, core_points: int = 1500) -> d
     ``scantalk.geometry.face`` reads them from ``assets/reference_face.npz``, written by
     ``scripts/make_reference_face.py`` (geometry does not import the data layer).
     """
+    from scantalk.geometry.face.reference import core_triangles
     from scantalk.geometry.face.surface import plane_section, sample_surface
 
     p = HeadParams()
     mesh = procedural_head(0, resolution)
     v, f = mesh.vertices, mesh.faces
-    tri_c = v[f].mean(axis=1)
-    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
-    n /= np.linalg.norm(n, axis=1, keepdims=True)
-    core = (np.abs(tri_c[:, 0]) < 0.06) & (tri_c[:, 1] > -0.11) & (tri_c[:, 1] < 0.075) & (n[:, 2] > -0.2)
+    core = core_triangles(v, f)
     pts, nrm = sample_surface(v, f[core], core_points, seed=0)
     section = plane_section(v, f, np.array([1.0, 0.0, 0.0]), 0.0, 0.0005)
     section = section[(section[:, 1] > -0.115) & (section[:, 1] < 0.105)]

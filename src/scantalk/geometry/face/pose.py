@@ -19,9 +19,9 @@ of the surface normalised to unit RMS radius (so nothing depends on the units):
    Multiface heads: the profile's best matches all lay on other planes or turns);
 4. **registration**: the best distinct profile matches and swept turns (plus the pose the mesh already has, when
    it is head-sized in m, cm or mm; distinct: 30 degrees apart in rotation or 2 cm in position, so a
-   match slid down the face with about the right rotation cannot hide the right one) are refined by trimmed point-to-plane ICP with scale of the
-   reference face (:mod:`.reference`, our procedural head) onto the surface, residuals measured
-   in the reference's metres;
+   match slid down the face with about the right rotation cannot hide the right one) are refined by
+   trimmed point-to-plane ICP with scale of the reference face (:mod:`.reference`, our procedural
+   head) onto the surface, residuals measured in the reference's metres;
 5. **choice** by the fit's cost and the cues of an upright face (:mod:`.pose_cues`: a mouth below
    the fitted nose, an opening or, where fits tie on a closed mouth, a lip line that can be cut
    open; a nose standing out of the cheeks);

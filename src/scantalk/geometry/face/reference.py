@@ -13,7 +13,7 @@ from importlib import resources
 
 import numpy as np
 
-__all__ = ["ReferenceFace", "reference_face"]
+__all__ = ["ReferenceFace", "core_triangles", "reference_face"]
 
 
 @dataclass(frozen=True)
@@ -42,3 +42,16 @@ def reference_face() -> ReferenceFace:
         data = np.load(fh, allow_pickle=False)
         arrays = {k: np.asarray(data[k]) for k in data.files}
     return ReferenceFace(**arrays)
+
+
+def core_triangles(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """(F,) bool: the triangles of a model-frame mesh (metres, y up, looking +z, nose tip near the
+    reference's) that make the reference face's core: |x| < 6 cm, chin to forehead, front-facing.
+    The reference's ``core_points`` are area-uniform samples of these triangles on our procedural head."""
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64)
+    centre = v[f].mean(axis=1)
+    n = np.cross(v[f[:, 1]] - v[f[:, 0]], v[f[:, 2]] - v[f[:, 0]])
+    with np.errstate(invalid="ignore", divide="ignore"):  # a degenerate triangle is simply not front-facing
+        nz = n[:, 2] / np.linalg.norm(n, axis=1)
+    return (np.abs(centre[:, 0]) < 0.06) & (centre[:, 1] > -0.11) & (centre[:, 1] < 0.075) & (nz > -0.2)
